@@ -1,0 +1,106 @@
+"""``eyesync demo``: a simulated board calibration end to end, on this machine alone.
+
+Simulates the KR6 R900 (with the Table-2 kinematic errors of the pixel-error
+paper) taking board views, writes the contract log, solves it with
+``eyesync solve``'s code, and compares eyesync and OpenCV's hand-eye methods
+with the truth. Writes the log, the truth, the Estimate and a plot.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from factors.initialisation import HAND_EYE_METHODS, board_pose_pnp, hand_eye_opencv
+from factors.kinematics import Robot
+from service.batch import estimator_from_log
+
+
+def hand_eye_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """Frobenius rotation error (pixel-error paper eq. 27) and translation error (mm, eq. 28)."""
+    return float(np.linalg.norm(T_est[:3, :3] - T_true[:3, :3])), float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3)
+
+
+def opencv_baselines(estimator) -> dict[str, np.ndarray]:
+    """``T_flange_camera`` from each OpenCV method on the same accepted views (nominal FK, PnP)."""
+    spec = estimator.spec()
+    views, _ = estimator.board_views()
+    T_bf = [spec.robot.fk(v.q) for v in views]
+    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in views]
+    return {m: hand_eye_opencv(T_bf, T_ct, m) for m in HAND_EYE_METHODS}
+
+
+def run_board_demo(out_dir: str, seed: int = 1, views: int = 12) -> dict:
+    """Run the demo; prints a table and returns it with the paths written."""
+    from clients.simfiles import write_simulation
+    from simdata.board import BoardScenario, simulate_board
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = simulate_board(BoardScenario(robot="table2", n_views=views, pixel_sigma=0.5, seed=seed))
+    log_path, truth_path = write_simulation(sim, str(out / "board.mcap"), None)
+    print(f"simulated {views} board views on the Table-2 KR6 R900 -> {log_path}")
+
+    estimator = estimator_from_log(log_path)
+    estimate = estimator.solve()
+    (out / "board.json").write_text(json.dumps(estimate, indent=1))
+    X_true = np.asarray(sim.truth["T_flange_camera"])
+
+    rows = []
+    for name, X in opencv_baselines(estimator).items():
+        rows.append((f"OpenCV {name}", *hand_eye_errors(X, X_true), None))
+    if estimate["T_flange_camera"] is not None:
+        sig = np.linalg.norm(estimate["hand_eye_sigma"]["trans"]) * 1e3
+        rows.append(("eyesync", *hand_eye_errors(np.asarray(estimate["T_flange_camera"]), X_true), sig))
+    print(f"\n| method | U_R (Frobenius) | U_T (mm) | reported 1-sigma (mm) |\n|---|---|---|---|")
+    for name, ur, ut, s in rows:
+        print(f"| {name} | {ur:.5f} | {ut:.3f} | {'' if s is None else f'{s:.3f}'} |")
+    print(f"\nrms reprojection {estimate['stats']['rms_reprojection_px']:.3f} px; "
+          f"solved in {estimate['stats']['solver']['seconds']:.2f} s; Estimate -> {out / 'board.json'}")
+    plot = plot_residuals(estimator, estimate, out / "board_residuals.png")
+    print(f"plot -> {plot}")
+    return {"rows": rows, "estimate": str(out / "board.json"), "plot": str(plot), "truth": str(truth_path)}
+
+
+def plot_residuals(estimator, estimate: dict, path: Path) -> Path:
+    """Corner reprojection residuals of the solved calibration, per view, as arrows on the image."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from factors.camera import Camera
+
+    spec = estimator.spec()
+    views, _ = estimator.board_views()
+    intr = estimate["intrinsics"]
+    cam = Camera(spec.camera.width, spec.camera.height, np.asarray(intr["K"]), np.asarray(intr["dist"]))
+    robot = spec.robot
+    offsets = estimate["joint_offsets"]["value"]
+    robot = robot.with_joint_offsets(np.array([o or 0.0 for o in offsets]))
+    X = np.asarray(estimate["T_flange_camera"])
+    T_bt = np.asarray(estimate["T_base_target"])
+    fig, ax = plt.subplots(figsize=(8, 6))
+    scale = 100.0
+    for v in views:
+        T_ct = np.linalg.inv(robot.fk(v.q) @ X) @ T_bt
+        p = v.object_points @ T_ct[:3, :3].T + T_ct[:3, 3]
+        r = v.corners - cam.project(p)
+        ax.quiver(v.corners[:, 0], v.corners[:, 1], r[:, 0] * scale, r[:, 1] * scale, angles="xy",
+                  scale_units="xy", scale=1, width=0.002)
+    ax.set_xlim(0, cam.width)
+    ax.set_ylim(cam.height, 0)
+    ax.set_aspect("equal")
+    ax.set_title(f"corner residuals x{scale:.0f} after calibration "
+                 f"(rms {estimate['stats']['rms_reprojection_px']:.2f} px, {len(views)} views)")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["run_board_demo", "opencv_baselines", "hand_eye_errors", "Robot"]

@@ -1,0 +1,150 @@
+"""Reprojection of all corners of one board image: one factor per image.
+
+Unknowns: the hand-eye ``X = T_flange_camera``, the board pose ``T_base_target``,
+the flange pose of this view ``T_base_flange`` and, optionally, the intrinsics
+``theta`` (see ``factors.camera``). The residual stacks every corner,
+
+    e = project(theta, (T_base_flange X)^-1 T_base_target p_target) - uv_measured,
+
+shape (2N,), ordered ``u0, v0, u1, v1, ...``. One vectorized factor per image is
+6-13x cheaper to linearize than one factor per corner (shared/NOTES.md).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from factors.camera import project
+from factors.robust import sqrt_weights
+
+
+def skew_rows(p: np.ndarray) -> np.ndarray:
+    """Skew matrices ``[p]x`` of points ``p`` (N, 3), shape (N, 3, 3)."""
+    S = np.zeros((len(p), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
+    return S
+
+
+def transform_points(T: gtsam.Pose3, p: np.ndarray, jacobian: bool = False):
+    """``T p`` for points ``p`` (N, 3) and, optionally, ``d(T p)/d xi`` (N, 3, 6).
+
+    ``xi = [w, v]`` perturbs ``T`` on the right (GTSAM's ``Pose3`` chart).
+    """
+    R = T.rotation().matrix()
+    q = p @ R.T + T.translation()
+    if not jacobian:
+        return q, None
+    D = np.empty((len(p), 3, 6))
+    D[:, :, :3] = -R @ skew_rows(p)  # d(R (p + w x p))/dw = -R [p]x
+    D[:, :, 3:] = R
+    return q, D
+
+
+def board_residual(
+    uv: np.ndarray,
+    p_target: np.ndarray,
+    X: gtsam.Pose3,
+    T_base_flange: gtsam.Pose3,
+    T_base_target: gtsam.Pose3,
+    theta: np.ndarray,
+    skew: float,
+    pixel_sigma: float = 1.0,
+    robust: str = "none",
+    robust_k: float = 3.0,
+    jacobians: bool = False,
+):
+    """Stacked reprojection residual of one image, with its Jacobians.
+
+    Parameters
+    ----------
+    uv : ndarray, shape (N, 2)
+        Detected corners (px).
+    p_target : ndarray, shape (N, 3)
+        The corners' board coordinates (target frame, m).
+    X, T_base_flange, T_base_target : gtsam.Pose3
+        ``T_flange_camera``, the flange pose of this view and the board pose.
+    theta : ndarray, shape (8,) or (9,)
+        Intrinsics ``[fx, fy, cx, cy, k1, k2, p1, p2(, k3)]``.
+    skew : float
+        ``K[0, 1]``, held fixed.
+    pixel_sigma, robust, robust_k
+        Only used for the per-point robust weights (``factors.robust``).
+
+    Returns
+    -------
+    e : ndarray, shape (2N,)
+    H : dict of ndarray, only with ``jacobians``
+        ``"X"``, ``"T_base_flange"``, ``"T_base_target"``: (2N, 6); ``"theta"``: (2N, len(theta)).
+    """
+    H_bc_bf, H_bc_X = np.empty((6, 6), order="F"), np.empty((6, 6), order="F")
+    H_ct_bc, H_ct_bt = np.empty((6, 6), order="F"), np.empty((6, 6), order="F")
+    T_base_camera = T_base_flange.compose(X, H_bc_bf, H_bc_X)
+    T_camera_target = T_base_camera.between(T_base_target, H_ct_bc, H_ct_bt)
+    p_cam, D_pose = transform_points(T_camera_target, p_target, jacobians)
+    # A point behind the camera has no projection: give it no weight rather than a wild residual.
+    front = p_cam[:, 2] > 1e-6
+    p_safe = np.where(front[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
+    pred, d_uv_d_p, d_uv_d_theta = project(theta, skew, p_safe, jacobians)
+    err = pred - uv
+    r = np.linalg.norm(err, axis=1) / pixel_sigma
+    w = sqrt_weights(r, robust, robust_k) * front
+    e = (err * w[:, None]).ravel()
+    if not jacobians:
+        return e, None
+    n = len(uv)
+    d_uv_d_xi = np.einsum("nij,njk->nik", d_uv_d_p, D_pose) * w[:, None, None]  # (N, 2, 6)
+    J_ct = d_uv_d_xi.reshape(2 * n, 6)
+    J_bc = J_ct @ H_ct_bc
+    H = {
+        "X": J_bc @ H_bc_X,
+        "T_base_flange": J_bc @ H_bc_bf,
+        "T_base_target": J_ct @ H_ct_bt,
+        "theta": (d_uv_d_theta * w[:, None, None]).reshape(2 * n, -1),
+    }
+    return e, H
+
+
+def _error(uv, p_target, theta_fixed, skew, keys, sigma, robust, robust_k, this, values, H):
+    k_X, k_bf, k_bt = keys[:3]
+    theta = values.atVector(keys[3]) if len(keys) > 3 else theta_fixed
+    e, J = board_residual(
+        uv, p_target, values.atPose3(k_X), values.atPose3(k_bf), values.atPose3(k_bt),
+        theta, skew, sigma, robust, robust_k, jacobians=H is not None,
+    )
+    if H is not None:
+        H[0] = np.asfortranarray(J["X"])
+        H[1] = np.asfortranarray(J["T_base_flange"])
+        H[2] = np.asfortranarray(J["T_base_target"])
+        if len(keys) > 3:
+            H[3] = np.asfortranarray(J["theta"])
+    return e
+
+
+def board_factor(
+    uv: np.ndarray,
+    p_target: np.ndarray,
+    key_X: int,
+    key_T_base_flange: int,
+    key_T_base_target: int,
+    pixel_sigma: float,
+    theta: np.ndarray,
+    skew: float,
+    key_theta: int | None = None,
+    robust: str = "none",
+    robust_k: float = 3.0,
+) -> gtsam.CustomFactor:
+    """The factor of one board image.
+
+    With ``key_theta`` the intrinsics are a variable (``theta`` is then unused);
+    without, they are held at ``theta``.
+    """
+    keys = [key_X, key_T_base_flange, key_T_base_target] + ([key_theta] if key_theta is not None else [])
+    noise = gtsam.noiseModel.Isotropic.Sigma(2 * len(uv), pixel_sigma)
+    fn = partial(_error, np.asarray(uv, float), np.asarray(p_target, float), np.asarray(theta, float), float(skew),
+                 keys, pixel_sigma, robust, robust_k)
+    return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), fn)

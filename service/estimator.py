@@ -1,0 +1,167 @@
+"""The estimator: contract messages in, the contract's Estimate out.
+
+The live service and the batch solve of a log feed it alike, one message at a
+time through ``Estimator.add``; only the source differs. Every message is
+validated at that boundary: a bad one is counted by reason and never used.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factors.board_factor import board_residual
+from factors.errors import EyesyncError
+from service.estimate import make_estimate
+from service.graph import (INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, ProblemSpec,
+                           build_board_problem, flange_key)
+from service.joint_buffer import JointBuffer
+from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
+                              parse)
+from service.solver import levenberg_marquardt
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EstimatorConfig:
+    """Tuning that is not in the Setup. Defaults are what the benchmarks use."""
+
+    kinematics: str = "dh"  # DH corrections fitted: "fixed" (trust the Setup's DH), "offsets" (joints 2-5), "dh"
+    joint_offset_sigma: float = 0.05  # rad, weak prior on each joint-offset correction
+    length_sigma: float = 1e-3  # m, prior on each a and d correction
+    twist_sigma: float = 2e-3  # rad, prior on each alpha correction
+    default_joint_sigma: float = 1e-4  # rad, when the Setup gives none (the contract's example value)
+    default_pixel_sigma: float = 0.5  # px, likewise
+    robust: str = "huber"  # per-corner robust weights: "none", "huber", "cauchy"
+    robust_k: float = 3.0  # sigmas
+    max_joint_gap: float = 0.05  # s: a camera stamp farther than this from joint states is not placed
+    static_rate: float = 1e-3  # rad/s: slower than this, a view counts as taken standing still
+    init_method: str = "PARK"  # OpenCV hand-eye method for the initial value
+    undetermined_ratio: float = 0.5  # posterior sigma / prior sigma above this: the data did not determine it
+
+
+class Estimator:
+    """Accumulates messages; ``solve()`` returns the current Estimate (a dict, contract format)."""
+
+    def __init__(self, config: EstimatorConfig | None = None):
+        self.config = config or EstimatorConfig()
+        self.setup: Setup | None = None
+        self.joints = JointBuffer()
+        self.targets: list[TargetDetection] = []
+        self.lines: list[LineDetection] = []
+        self.rejections = RejectionCounter()
+        self._target_seqs: set[int] = set()
+        self._line_seqs: set[int] = set()
+
+    # -- intake ---------------------------------------------------------------------------------
+
+    def add(self, topic: str, payload) -> bool:
+        """Validate and keep one message. Returns ``False`` for a rejected one (counted by reason)."""
+        try:
+            msg = parse(topic, payload)
+            self._accept(topic, msg)
+        except MessageError as err:
+            self.rejections.add(topic, err)
+            return False
+        return True
+
+    def _accept(self, topic: str, msg) -> None:
+        if isinstance(msg, Setup):
+            if self.setup is not None and msg.raw != self.setup.raw:
+                raise MessageError("setup_conflict", "setup: a different Setup arrived after the first; kept the first")
+            self.setup = msg
+        elif isinstance(msg, JointState):
+            if not self.joints.add(msg):
+                raise MessageError("duplicate", f"joint_states: seq {msg.seq} received twice")
+        elif isinstance(msg, TargetDetection):
+            self._check_new(msg.seq, self._target_seqs, topic)
+            self.targets.append(msg)
+        elif isinstance(msg, LineDetection):
+            self._check_new(msg.seq, self._line_seqs, topic)
+            self.lines.append(msg)
+
+    @staticmethod
+    def _check_new(seq: int, seen: set[int], topic: str) -> None:
+        if seq in seen:
+            raise MessageError("duplicate", f"{topic}: seq {seq} received twice")
+        seen.add(seq)
+
+    # -- solve ----------------------------------------------------------------------------------
+
+    def spec(self) -> ProblemSpec:
+        s = self.setup
+        if s is None:
+            raise EyesyncError("no Setup received: the estimator needs the robot and camera model")
+        c = self.config
+        prior = None
+        if s.hand_eye_prior is not None:
+            prior = (s.hand_eye_prior.T_flange_camera, s.hand_eye_prior.sigma_rot, s.hand_eye_prior.sigma_trans)
+        return ProblemSpec(
+            robot=s.robot, camera=s.camera,
+            pixel_sigma=s.pixel_sigma or c.default_pixel_sigma,
+            joint_sigma=s.joint_sigma or c.default_joint_sigma,
+            camera_sigma=s.camera_sigma, hand_eye_prior=prior,
+            kinematics=c.kinematics, joint_offset_sigma=c.joint_offset_sigma,
+            length_sigma=c.length_sigma, twist_sigma=c.twist_sigma,
+            robust=c.robust, robust_k=c.robust_k, init_method=c.init_method,
+        )
+
+    def board_views(self) -> tuple[list[BoardView], dict]:
+        """Board detections placed on the joint stream; and counts of those that could not be."""
+        views, skipped = [], {"no_joint_states_at_stamp": 0, "taken_while_moving": 0}
+        for det in sorted(self.targets, key=lambda d: d.stamp):
+            got = self.joints.interpolate(det.stamp, self.config.max_joint_gap)
+            if got is None:
+                skipped["no_joint_states_at_stamp"] += 1
+                continue
+            q, rate = got
+            if np.max(np.abs(rate)) > self.config.static_rate:
+                # Time offset and motion blur are not modelled for board views yet: count them.
+                skipped["taken_while_moving"] += 1
+            views.append(BoardView(q, det.corners, det.object_points, det.stamp))
+        return views, skipped
+
+    def solve(self) -> dict:
+        """Batch solve of everything received so far; the contract's Estimate."""
+        spec = self.spec()
+        views, skipped = self.board_views()
+        notes = {k: v for k, v in skipped.items() if v}
+        problem = build_board_problem(spec, views)
+        values, info = levenberg_marquardt(problem.graph, problem.values)
+        marginals = gtsam.Marginals(problem.graph, values)
+        rms = reprojection_rms(spec, views, values)
+        stats = {
+            "joint_states": len(self.joints),
+            "target_detections": len(self.targets),
+            "line_detections": len(self.lines),
+            "factors": problem.graph.size(),
+            "rms_reprojection_px": rms,
+            "views_used": len(views),
+            "views_skipped": notes,
+            "rejected": self.rejections.as_dict(),
+            "joint_state_gaps": self.joints.gaps,
+            "solver": {"iterations": info.iterations, "seconds": round(info.seconds, 4),
+                       "initial_error": info.initial_error, "final_error": info.final_error,
+                       "converged": info.converged},
+        }
+        stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
+        return make_estimate(spec, problem, values, marginals, stats, stamp, self.config.undetermined_ratio)
+
+
+def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
+    """RMS corner reprojection error (px) over all views, without robust weights."""
+    theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
+    X, T_bt = values.atPose3(X_KEY), values.atPose3(TARGET_KEY)
+    sq, n = 0.0, 0
+    for i, v in enumerate(views):
+        e, _ = board_residual(v.corners, v.object_points, X, values.atPose3(flange_key(i)), T_bt, theta, spec.camera.skew)
+        sq += float(e @ e)
+        n += len(v.corners)
+    return float(np.sqrt(sq / max(n, 1)))
+
+
+__all__ = ["Estimator", "EstimatorConfig", "OFFSETS_KEY"]

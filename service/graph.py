@@ -1,0 +1,171 @@
+"""From accepted board views to a GTSAM graph with initial values.
+
+Variables (GTSAM symbols):
+
+- ``x0``  X = T_flange_camera (Pose3)
+- ``t0``  T_base_target (Pose3)
+- ``k0``  intrinsics theta (Vector, only when the Setup gives camera sigmas)
+- ``o0``  corrections of the separable DH parameters (Vector, m and rad; see ``KINEMATIC_MODELS``)
+- ``f<i>`` T_base_flange of view i (Pose3)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors.board_factor import board_factor
+from factors.camera import Camera
+from factors.errors import EyesyncError
+from factors.initialisation import board_pose_in_base, board_pose_pnp, hand_eye_opencv
+from factors.kinematics import Robot
+from factors.robot_pose_factor import robot_pose_factor
+
+X_KEY = gtsam.symbol("x", 0)
+TARGET_KEY = gtsam.symbol("t", 0)
+INTRINSICS_KEY = gtsam.symbol("k", 0)
+OFFSETS_KEY = gtsam.symbol("o", 0)
+
+# DH parameters a board calibration can separate, as indices into the 24 of
+# factors.kinematics.DH_PARAMS (link i, parameter k -> 4 i + k; k: theta_offset, d, a, alpha).
+# Joint 1's theta_offset and d act before its rotation: the board pose absorbs them.
+# All of link 6 acts after joint 6's rotation: the hand-eye X absorbs it.
+OFFSET_PARAMS = (4, 8, 12, 16)  # theta_offset of joints 2-5
+DH_FREE_PARAMS = (2, 3) + tuple(range(4, 20))  # a1, alpha1, and all of links 2-5
+KINEMATIC_MODELS = {"fixed": (), "offsets": OFFSET_PARAMS, "dh": DH_FREE_PARAMS}
+
+
+def param_name(index: int) -> str:
+    """``"theta_offset_3"`` etc. (joints 1-based) of a DH correction index."""
+    from factors.kinematics import DH_PARAMS
+
+    return f"{DH_PARAMS[index % 4]}_{index // 4 + 1}"
+
+
+def flange_key(i: int) -> int:
+    return gtsam.symbol("f", i)
+
+
+@dataclass
+class BoardView:
+    """One accepted board image with the joint angles (6,) rad measured at its exposure."""
+
+    q: np.ndarray
+    corners: np.ndarray  # (N, 2) px
+    object_points: np.ndarray  # (N, 3) m, target frame
+    stamp: float
+
+
+@dataclass
+class ProblemSpec:
+    """Everything the graph needs besides the views."""
+
+    robot: Robot
+    camera: Camera
+    pixel_sigma: float
+    joint_sigma: float
+    camera_sigma: dict | None = None
+    hand_eye_prior: tuple[np.ndarray, float, float] | None = None  # (T_flange_camera, sigma_rot, sigma_trans)
+    kinematics: str = "dh"  # which DH corrections to fit: a key of KINEMATIC_MODELS
+    joint_offset_sigma: float = 0.05  # rad: weak, a 1-degree mastering bias must fit
+    length_sigma: float = 1e-3  # m, prior on a and d corrections
+    twist_sigma: float = 2e-3  # rad, prior on alpha corrections
+    weak_sigma_rot: float = 1.0
+    weak_sigma_trans: float = 1.0
+    robust: str = "huber"
+    robust_k: float = 3.0
+    init_method: str = "PARK"
+
+
+@dataclass
+class Problem:
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    prior_sigmas: dict = field(default_factory=dict)  # key -> (dim,) prior 1-sigma, for observability checks
+    n_views: int = 0
+    kinematic_params: tuple[int, ...] = ()  # DH indices of the entries of OFFSETS_KEY
+
+
+def kinematic_params(spec: ProblemSpec) -> tuple[int, ...]:
+    try:
+        return KINEMATIC_MODELS[spec.kinematics]
+    except KeyError:
+        raise EyesyncError(f"kinematics must be one of {sorted(KINEMATIC_MODELS)}, got {spec.kinematics!r}") from None
+
+
+def correction_prior_sigmas(spec: ProblemSpec, params: tuple[int, ...]) -> np.ndarray:
+    """Prior 1-sigma (m,) of each DH correction: theta_offset, d, a, alpha by ``index % 4``."""
+    by_kind = (spec.joint_offset_sigma, spec.length_sigma, spec.length_sigma, spec.twist_sigma)
+    return np.array([by_kind[i % 4] for i in params])
+
+
+def intrinsics_prior_sigmas(camera: Camera, sigma: dict) -> np.ndarray:
+    """Prior 1-sigma of theta = [fx, fy, cx, cy, dist...] from the contract's ``{"f", "c", "dist"}``."""
+    return np.array([sigma["f"], sigma["f"], sigma["c"], sigma["c"]] + [sigma["dist"]] * len(camera.dist), dtype=float)
+
+
+def initial_hand_eye(spec: ProblemSpec, views: list[BoardView], T_camera_target: list[np.ndarray]) -> np.ndarray:
+    """OpenCV's closed form where it can run, else the Setup's prior."""
+    T_bf = [spec.robot.fk(v.q) for v in views]
+    if len(views) >= 3:
+        try:
+            X = hand_eye_opencv(T_bf, T_camera_target, spec.init_method)
+            if abs(np.linalg.det(X[:3, :3]) - 1.0) < 1e-6:
+                return X
+        except EyesyncError:
+            pass
+    if spec.hand_eye_prior is not None:
+        return spec.hand_eye_prior[0]
+    raise EyesyncError(f"cannot initialise the hand-eye from {len(views)} view(s) without a hand_eye_prior")
+
+
+def build_board_problem(spec: ProblemSpec, views: list[BoardView]) -> Problem:
+    """Graph and initial values of the board calibration (no solve)."""
+    if not views:
+        raise EyesyncError("no board views to calibrate from")
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    prior_sigmas: dict[int, np.ndarray] = {}
+
+    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in views]
+    X0 = initial_hand_eye(spec, views, T_ct)
+    T_bf0 = [spec.robot.fk(v.q) for v in views]
+    values.insert(X_KEY, gtsam.Pose3(X0))
+    values.insert(TARGET_KEY, gtsam.Pose3(board_pose_in_base(T_bf0, X0, T_ct)))
+
+    # Hand-eye prior: the Setup's, or a weak one so that a degenerate view set stays solvable
+    # and shows up as "undetermined" (posterior ~ prior) instead of as a singular system.
+    if spec.hand_eye_prior is not None:
+        X_prior, s_rot, s_trans = spec.hand_eye_prior
+    else:
+        X_prior, s_rot, s_trans = X0, spec.weak_sigma_rot, spec.weak_sigma_trans
+    sig_X = np.array([s_rot] * 3 + [s_trans] * 3)
+    graph.add(gtsam.PriorFactorPose3(X_KEY, gtsam.Pose3(X_prior), gtsam.noiseModel.Diagonal.Sigmas(sig_X)))
+    prior_sigmas[X_KEY] = sig_X
+
+    key_theta = None
+    if spec.camera_sigma is not None:
+        key_theta = INTRINSICS_KEY
+        sig_k = intrinsics_prior_sigmas(spec.camera, spec.camera_sigma)
+        values.insert(INTRINSICS_KEY, spec.camera.theta)
+        graph.add(gtsam.PriorFactorVector(INTRINSICS_KEY, spec.camera.theta, gtsam.noiseModel.Diagonal.Sigmas(sig_k)))
+        prior_sigmas[INTRINSICS_KEY] = sig_k
+
+    params = kinematic_params(spec)
+    key_off = None
+    if params:
+        key_off = OFFSETS_KEY
+        sig_o = correction_prior_sigmas(spec, params)
+        values.insert(OFFSETS_KEY, np.zeros(len(params)))
+        graph.add(gtsam.PriorFactorVector(OFFSETS_KEY, np.zeros(len(params)), gtsam.noiseModel.Diagonal.Sigmas(sig_o)))
+        prior_sigmas[OFFSETS_KEY] = sig_o
+
+    for i, (v, T0) in enumerate(zip(views, T_bf0)):
+        fk = flange_key(i)
+        values.insert(fk, gtsam.Pose3(T0))
+        graph.add(robot_pose_factor(spec.robot, v.q, spec.joint_sigma, fk, key_off, params))
+        graph.add(board_factor(v.corners, v.object_points, X_KEY, fk, TARGET_KEY, spec.pixel_sigma,
+                               spec.camera.theta, spec.camera.skew, key_theta, spec.robust, spec.robust_k))
+    return Problem(graph, values, prior_sigmas, len(views), params)

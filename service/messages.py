@@ -1,0 +1,726 @@
+"""Parse and validate every contract message at the boundary (``../shared/CONTRACT.md``).
+
+``parse(topic, payload)`` turns one JSON payload into a frozen dataclass with
+numpy arrays, or raises ``MessageError`` whose ``reason`` is a short stable
+code for counting and whose text names the field and the shape, e.g.
+``camera/target: corners[3] must be [u, v], got 3 numbers``. Nothing that
+passes here can hold NaN, infinities, booleans posing as numbers or arrays of
+the wrong shape, so the estimator never checks again.
+
+Rejection reasons (stable, snake_case):
+
+``bad_json``, ``not_object``, ``missing_field``, ``wrong_type``, ``non_finite``,
+``wrong_length``, ``too_large``, ``mismatched_lengths``, ``too_few_points``,
+``out_of_range``, ``not_rotation``, ``unknown_topic``.
+
+``SCHEMAS`` holds a JSON Schema (draft-07) per logged topic, so that tools such
+as Foxglove can open the MCAP logs; validation itself is done here in code,
+not by a schema library.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.camera import Camera
+from factors.errors import EyesyncError
+from factors.kinematics import Robot
+
+logger = logging.getLogger(__name__)
+
+TOPICS = ("setup", "joint_states", "camera/target", "camera/line")
+
+MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+MAX_POINTS = 100_000
+MAX_ABS_STAMP = 1e10  # s; about 317 years, so any real clock, but not garbage
+MAX_SEQ = 2**63  # seq must fit an int64 for whoever stores it
+ROTATION_TOL = 1e-6
+DEFAULT_SIGMA_ROT = 0.05  # rad
+DEFAULT_SIGMA_TRANS = 0.01  # m
+
+
+class MessageError(EyesyncError, ValueError):
+    """A message that breaks the contract.
+
+    Attributes
+    ----------
+    reason : str
+        Short stable snake_case code, used to count rejections by kind.
+    topic : str or None
+        The topic the message came on, once known.
+    """
+
+    def __init__(self, reason: str, message: str, topic: str | None = None):
+        super().__init__(message)
+        self.reason = reason
+        self.topic = topic
+
+
+# ----------------------------------------------------------------------------
+# Parsed messages
+# ----------------------------------------------------------------------------
+# eq=False: the fields are numpy arrays, whose == is elementwise, so the
+# generated __eq__ would raise; identity equality is the honest one.
+
+
+@dataclass(frozen=True, eq=False)
+class JointState:
+    """One sample of the robot's joint angles.
+
+    Attributes
+    ----------
+    stamp : float
+        Robot clock at the sampling step (s).
+    seq : int
+        Sample counter, +1 per sampling step.
+    position : ndarray, shape (6,)
+        Joint angles ``q`` (rad), read-only.
+    """
+
+    stamp: float
+    seq: int
+    position: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TargetDetection:
+    """Detected corners of the calibration board in one image.
+
+    Attributes
+    ----------
+    stamp : float
+        Camera clock of the image (s).
+    seq : int
+        Image counter.
+    corners : ndarray, shape (N, 2)
+        Pixels ``(u, v)`` (OpenCV convention), N >= 4, read-only.
+    object_points : ndarray, shape (N, 3)
+        The matching board points in the target frame (m), read-only.
+    """
+
+    stamp: float
+    seq: int
+    corners: np.ndarray
+    object_points: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class LineDetection:
+    """Detected centre pixels of the followed line in one image.
+
+    Attributes
+    ----------
+    stamp : float
+        Camera clock of the image (s).
+    seq : int
+        Image counter.
+    points : ndarray, shape (N, 2)
+        Pixels ``(u, v)``, N >= 2, not matched to physical line points, read-only.
+    """
+
+    stamp: float
+    seq: int
+    points: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class HandEyePrior:
+    """Prior on the hand-eye pose.
+
+    Attributes
+    ----------
+    T_flange_camera : ndarray, shape (4, 4)
+        Camera pose in the flange frame, rotation exactly orthonormal, read-only.
+    sigma_rot : float
+        1-sigma of the rotation, per axis (rad).
+    sigma_trans : float
+        1-sigma of the translation, per axis (m).
+    """
+
+    T_flange_camera: np.ndarray
+    sigma_rot: float
+    sigma_trans: float
+
+
+@dataclass(frozen=True, eq=False)
+class Setup:
+    """The robot, camera and line description sent once by the robot side.
+
+    Attributes
+    ----------
+    robot : Robot
+        Nominal DH kinematics.
+    camera : Camera
+        Prior intrinsics.
+    camera_sigma : dict or None
+        ``{"f": px, "c": px, "dist": unitless}`` 1-sigma of the intrinsics
+        prior; ``None`` holds the intrinsics at the prior.
+    hand_eye_prior : HandEyePrior or None
+        Prior on ``T_flange_camera``, if any.
+    line_plane_normal : ndarray, shape (3,)
+        Unit normal of the nominal line plane, base frame, read-only.
+    line_plane_offset : float
+        Plane offset (m): the plane is ``normal . p_base = offset``.
+    joint_sigma : float or None
+        1-sigma of each joint angle per sample (rad).
+    pixel_sigma : float or None
+        1-sigma of each detected pixel coordinate (px).
+    raw : dict
+        The validated JSON object as received (unknown fields included).
+    """
+
+    robot: Robot
+    camera: Camera
+    camera_sigma: dict | None
+    hand_eye_prior: HandEyePrior | None
+    line_plane_normal: np.ndarray
+    line_plane_offset: float
+    joint_sigma: float | None
+    pixel_sigma: float | None
+    raw: dict
+
+
+# ----------------------------------------------------------------------------
+# Entry point
+# ----------------------------------------------------------------------------
+
+
+def parse(topic: str, payload: bytes | str | dict):
+    """Parse and validate one message.
+
+    Parameters
+    ----------
+    topic : str
+        One of ``TOPICS``.
+    payload : bytes, str or dict
+        The JSON text (UTF-8 bytes or str), or an already decoded object.
+
+    Returns
+    -------
+    Setup, JointState, TargetDetection or LineDetection
+
+    Raises
+    ------
+    MessageError
+        With ``reason`` and a message ``"<topic>: <field> ..."``.
+    """
+    parser = _PARSERS.get(topic)
+    if parser is None:
+        raise MessageError("unknown_topic", f"{topic!r}: unknown topic, expected one of {', '.join(TOPICS)}", topic)
+    try:
+        return parser(_load(payload))
+    except MessageError as e:
+        # Raised from deep helpers without the topic; prefix it once here.
+        raise MessageError(e.reason, f"{topic}: {e}", topic) from None
+
+
+def _load(payload: bytes | str | dict) -> dict:
+    """The payload as a JSON object (dict), size- and syntax-checked."""
+    if isinstance(payload, dict):
+        return payload
+    if isinstance(payload, str):
+        payload = payload.encode("utf-8", errors="surrogatepass")
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError("wrong_type", f"payload must be JSON bytes, str or dict, got {type(payload).__name__}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("too_large", f"payload is {len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    try:
+        text = bytes(payload).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise MessageError("bad_json", f"payload is not UTF-8 ({e.reason} at byte {e.start})") from None
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except MessageError:
+        raise
+    except RecursionError:
+        raise MessageError("bad_json", "payload nests too deeply") from None
+    except ValueError as e:
+        # JSONDecodeError, and int() refusing over-long digit strings.
+        raise MessageError("bad_json", f"payload is not JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise MessageError("not_object", f"payload must be a JSON object, got {_json_type(obj)}")
+    return obj
+
+
+def _reject_constant(name: str):
+    # Python's json accepts NaN/Infinity literals, which are not JSON.
+    raise MessageError("non_finite", f"payload holds {name}, which is not a finite number")
+
+
+# ----------------------------------------------------------------------------
+# Field helpers: each names the field path in its error
+# ----------------------------------------------------------------------------
+
+
+def _json_type(x) -> str:
+    if x is None:
+        return "null"
+    if isinstance(x, bool):
+        return "a boolean"
+    if isinstance(x, str):
+        return "a string"
+    if isinstance(x, dict):
+        return "an object"
+    if isinstance(x, (list, tuple)):
+        return f"a list of {len(x)}"
+    if _is_number(x):
+        return "a number"
+    return type(x).__name__
+
+
+def _numbers(n: int) -> str:
+    return "1 number" if n == 1 else f"{n} numbers"
+
+
+def _is_number(x) -> bool:
+    # bool is an int in Python but never a number in the contract.
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _field(obj: dict, key: str, path: str):
+    """``obj[key]``, or ``missing_field`` naming ``path``."""
+    if key not in obj:
+        raise MessageError("missing_field", f"{path} is missing")
+    return obj[key]
+
+
+def _object(x, path: str) -> dict:
+    if not isinstance(x, dict):
+        raise MessageError("wrong_type", f"{path} must be an object, got {_json_type(x)}")
+    return x
+
+
+def _list(x, path: str, what: str) -> list:
+    if isinstance(x, np.ndarray):  # dict payloads built in Python may hold arrays
+        x = x.tolist()
+    if not isinstance(x, (list, tuple)):
+        raise MessageError("wrong_type", f"{path} must be {what}, got {_json_type(x)}")
+    return x
+
+
+def _number(x, path: str) -> float:
+    """A finite real number as float."""
+    if not _is_number(x):
+        raise MessageError("wrong_type", f"{path} must be a number, got {_json_type(x)}")
+    try:
+        v = float(x)
+    except OverflowError:
+        raise MessageError("non_finite", f"{path} is too large for a float64") from None
+    if not math.isfinite(v):
+        raise MessageError("non_finite", f"{path} must be finite, got {v}")
+    return v
+
+
+def _positive(x, path: str) -> float:
+    v = _number(x, path)
+    if v <= 0.0:
+        raise MessageError("out_of_range", f"{path} must be > 0, got {v}")
+    return v
+
+
+def _integer(x, path: str) -> int:
+    """An integer; an integral float such as ``3.0`` (as some JSON writers emit) is accepted."""
+    if isinstance(x, (float, np.floating)) and not isinstance(x, bool):
+        v = _number(x, path)
+        if not v.is_integer():
+            raise MessageError("wrong_type", f"{path} must be an integer, got {v}")
+        return int(v)
+    if not _is_number(x):
+        raise MessageError("wrong_type", f"{path} must be an integer, got {_json_type(x)}")
+    return int(x)
+
+
+def _vector(x, n: int | tuple[int, ...], path: str, what: str) -> np.ndarray:
+    """A list of ``n`` (or any count in ``n``) numbers, shape (n,)."""
+    counts = (n,) if isinstance(n, int) else n
+    x = _list(x, path, what)
+    if len(x) not in counts:
+        raise MessageError("wrong_length", f"{path} must be {what}, got {_numbers(len(x))}")
+    return np.array([_number(v, f"{path}[{i}]") for i, v in enumerate(x)], dtype=float)
+
+
+def _matrix(x, rows: int, cols: int, path: str) -> np.ndarray:
+    """A nested list of ``rows`` lists of ``cols`` numbers, shape (rows, cols)."""
+    x = _list(x, path, f"a {rows}x{cols} matrix (list of {rows} rows)")
+    if len(x) != rows:
+        raise MessageError("wrong_length", f"{path} must be a {rows}x{cols} matrix, got {len(x)} rows")
+    return np.stack([_vector(r, cols, f"{path}[{i}]", f"a row of {cols} numbers") for i, r in enumerate(x)])
+
+
+def _points(x, dim: int, path: str, label: str) -> np.ndarray:
+    """A list of points of ``dim`` numbers each, shape (N, dim).
+
+    The point count is checked by the caller (``too_large`` first) so that a
+    huge list is refused before it is walked.
+    """
+    out = np.empty((len(x), dim))
+    for i, p in enumerate(x):
+        p = _list(p, f"{path}[{i}]", label)
+        if len(p) != dim:
+            raise MessageError("wrong_length", f"{path}[{i}] must be {label}, got {_numbers(len(p))}")
+        for j, v in enumerate(p):
+            out[i, j] = _number(v, f"{path}[{i}][{j}]")
+    return out
+
+
+def _point_list(obj: dict, key: str, path: str, label: str) -> list:
+    """The raw list ``obj[key]``, size-limited to ``MAX_POINTS``."""
+    x = _list(_field(obj, key, path), path, f"a list of {label}")
+    if len(x) > MAX_POINTS:
+        raise MessageError("too_large", f"{path} has {len(x)} points, at most {MAX_POINTS}")
+    return x
+
+
+def _stamp(obj: dict) -> float:
+    v = _number(_field(obj, "stamp", "stamp"), "stamp")
+    if abs(v) >= MAX_ABS_STAMP:
+        raise MessageError("out_of_range", f"stamp must be within +-{MAX_ABS_STAMP:g} s, got {v!r}")
+    return v
+
+
+def _seq(obj: dict) -> int:
+    v = _integer(_field(obj, "seq", "seq"), "seq")
+    if not 0 <= v < MAX_SEQ:
+        raise MessageError("out_of_range", f"seq must be a non-negative int64, got {v}")
+    return v
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    # The dataclasses are frozen; make their arrays so too.
+    a.flags.writeable = False
+    return a
+
+
+# ----------------------------------------------------------------------------
+# Per-topic parsers
+# ----------------------------------------------------------------------------
+
+
+def _parse_joint_state(obj: dict) -> JointState:
+    position = _vector(_field(obj, "position", "position"), 6, "position", "[q1, ..., q6]")
+    return JointState(_stamp(obj), _seq(obj), _frozen(position))
+
+
+def _parse_target_detection(obj: dict) -> TargetDetection:
+    stamp, seq = _stamp(obj), _seq(obj)
+    corners = _point_list(obj, "corners", "corners", "[u, v]")
+    object_points = _point_list(obj, "object_points", "object_points", "[x, y, z]")
+    if len(corners) != len(object_points):
+        raise MessageError(
+            "mismatched_lengths", f"corners has {len(corners)} points but object_points has {len(object_points)}"
+        )
+    if len(corners) < 4:
+        raise MessageError("too_few_points", f"corners must hold at least 4 points, got {len(corners)}")
+    uv = _points(corners, 2, "corners", "[u, v]")
+    xyz = _points(object_points, 3, "object_points", "[x, y, z]")
+    return TargetDetection(stamp, seq, _frozen(uv), _frozen(xyz))
+
+
+def _parse_line_detection(obj: dict) -> LineDetection:
+    stamp, seq = _stamp(obj), _seq(obj)
+    points = _point_list(obj, "points", "points", "[u, v]")
+    if len(points) < 2:
+        raise MessageError("too_few_points", f"points must hold at least 2 points, got {len(points)}")
+    return LineDetection(stamp, seq, _frozen(_points(points, 2, "points", "[u, v]")))
+
+
+def _parse_robot(x) -> Robot:
+    robot = _object(x, "robot")
+    dh = _list(_field(robot, "dh", "robot.dh"), "robot.dh", "a list of 6 DH links")
+    if len(dh) != 6:
+        raise MessageError("wrong_length", f"robot.dh must hold 6 links, got {len(dh)}")
+    links = []
+    for i, link in enumerate(dh):
+        link = _object(link, f"robot.dh[{i}]")
+        links.append({k: _number(_field(link, k, f"robot.dh[{i}].{k}"), f"robot.dh[{i}].{k}") for k in ("a", "alpha", "d", "theta_offset")})
+    return Robot.from_dh(links)
+
+
+def _parse_size(cam: dict, key: str) -> int:
+    path = f"camera.{key}"
+    v = _integer(_field(cam, key, path), path)
+    if v <= 0:
+        raise MessageError("out_of_range", f"{path} must be a positive integer, got {v}")
+    return v
+
+
+def _parse_K(cam: dict) -> np.ndarray:
+    K = _matrix(_field(cam, "K", "camera.K"), 3, 3, "camera.K")
+    # Exact structure of the contract's K, up to float noise of a writer's arithmetic.
+    if max(abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1]), abs(K[2, 2] - 1.0)) > 1e-12:
+        raise MessageError("out_of_range", f"camera.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if K[0, 0] <= 0.0 or K[1, 1] <= 0.0:
+        raise MessageError("out_of_range", f"camera.K fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    return K
+
+
+def _parse_camera_sigma(cam: dict) -> dict | None:
+    sigma = cam.get("sigma")
+    if sigma is None:  # absent or null: intrinsics held at the prior
+        return None
+    sigma = _object(sigma, "camera.sigma")
+    return {k: _positive(_field(sigma, k, f"camera.sigma.{k}"), f"camera.sigma.{k}") for k in ("f", "c", "dist")}
+
+
+def _parse_camera(x) -> tuple[Camera, dict | None]:
+    cam = _object(x, "camera")
+    width, height = _parse_size(cam, "width"), _parse_size(cam, "height")
+    K = _parse_K(cam)
+    dist = _vector(_field(cam, "dist", "camera.dist"), (4, 5), "camera.dist", "[k1, k2, p1, p2] or [k1, k2, p1, p2, k3]")
+    return Camera(width, height, K, dist), _parse_camera_sigma(cam)
+
+
+def _proper_rotation(R: np.ndarray, path: str) -> np.ndarray:
+    """``R`` (3, 3) checked orthonormal with det +1, then re-orthonormalized by SVD.
+
+    Matrices printed with ~16 digits are orthonormal only to ~1e-16; the
+    projection removes that noise so that GTSAM's Rot3 sees an exact rotation.
+    """
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > ROTATION_TOL:
+        raise MessageError("not_rotation", f"{path} rotation is not orthonormal (max |R^T R - I| = {err:.3g})")
+    det = np.linalg.det(R)
+    if det <= 0.0:
+        raise MessageError("not_rotation", f"{path} rotation has det {det:.6g}, expected +1 (a reflection)")
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
+
+
+def _parse_hand_eye_prior(x) -> HandEyePrior | None:
+    if x is None:
+        return None
+    prior = _object(x, "hand_eye_prior")
+    path = "hand_eye_prior.T_flange_camera"
+    T = _matrix(_field(prior, "T_flange_camera", path), 4, 4, path)
+    if np.any(T[3] != [0.0, 0.0, 0.0, 1.0]):
+        raise MessageError("out_of_range", f"{path} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    T[:3, :3] = _proper_rotation(T[:3, :3], path)
+    sigma_rot = _positive(prior.get("sigma_rot", DEFAULT_SIGMA_ROT), "hand_eye_prior.sigma_rot")
+    sigma_trans = _positive(prior.get("sigma_trans", DEFAULT_SIGMA_TRANS), "hand_eye_prior.sigma_trans")
+    return HandEyePrior(_frozen(T), sigma_rot, sigma_trans)
+
+
+def _parse_line_plane(x) -> tuple[np.ndarray, float]:
+    plane = _object(x, "line_plane")
+    normal = _vector(_field(plane, "normal", "line_plane.normal"), 3, "line_plane.normal", "[nx, ny, nz]")
+    offset = _number(_field(plane, "offset", "line_plane.offset"), "line_plane.offset")
+    norm = float(np.linalg.norm(normal))
+    if norm == 0.0:
+        raise MessageError("out_of_range", "line_plane.normal must be non-zero")
+    # n . p = d and (n/|n|) . p = d/|n| are the same plane.
+    return normal / norm, offset / norm
+
+
+def _optional_positive(obj: dict, key: str) -> float | None:
+    x = obj.get(key)
+    return None if x is None else _positive(x, key)
+
+
+def _parse_setup(obj: dict) -> Setup:
+    robot = _parse_robot(_field(obj, "robot", "robot"))
+    camera, camera_sigma = _parse_camera(_field(obj, "camera", "camera"))
+    hand_eye_prior = _parse_hand_eye_prior(obj.get("hand_eye_prior"))
+    normal, offset = _parse_line_plane(_field(obj, "line_plane", "line_plane"))
+    return Setup(
+        robot=robot,
+        camera=camera,
+        camera_sigma=camera_sigma,
+        hand_eye_prior=hand_eye_prior,
+        line_plane_normal=_frozen(normal),
+        line_plane_offset=offset,
+        joint_sigma=_optional_positive(obj, "joint_sigma"),
+        pixel_sigma=_optional_positive(obj, "pixel_sigma"),
+        raw=obj,
+    )
+
+
+_PARSERS = {
+    "setup": _parse_setup,
+    "joint_states": _parse_joint_state,
+    "camera/target": _parse_target_detection,
+    "camera/line": _parse_line_detection,
+}
+
+
+# ----------------------------------------------------------------------------
+# Counting rejections
+# ----------------------------------------------------------------------------
+
+
+class RejectionCounter:
+    """Counts rejected messages by reason and topic; logs each kind once.
+
+    A kind is a ``(topic, reason)`` pair. The first rejection of a kind is
+    logged as a warning and kept as its example; later ones are only counted,
+    so a sender stuck on one mistake cannot flood the log. Thread-safe (Zenoh
+    callbacks run on several threads).
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._by_reason: Counter[str] = Counter()
+        self._by_topic: Counter[str] = Counter()
+        self._examples: dict[str, str] = {}
+
+    def add(self, topic: str, err: MessageError) -> None:
+        """Count one rejected message on ``topic``."""
+        reason = getattr(err, "reason", "unknown")
+        kind = f"{topic}/{reason}"
+        with self._lock:
+            self._by_reason[reason] += 1
+            self._by_topic[topic] += 1
+            first = kind not in self._examples
+            if first:
+                self._examples[kind] = str(err)
+        if first:
+            logger.warning("rejected a %s message (%s): %s; further ones of this kind are only counted", topic, reason, err)
+
+    @property
+    def total(self) -> int:
+        """Number of rejected messages."""
+        with self._lock:
+            return sum(self._by_reason.values())
+
+    def as_dict(self) -> dict:
+        """``{"total", "by_reason", "by_topic", "examples"}``, JSON-ready."""
+        with self._lock:
+            return {
+                "total": sum(self._by_reason.values()),
+                "by_reason": dict(self._by_reason),
+                "by_topic": dict(self._by_topic),
+                "examples": dict(self._examples),
+            }
+
+
+# ----------------------------------------------------------------------------
+# JSON Schemas (draft-07) for the MCAP channels
+# ----------------------------------------------------------------------------
+# Built by small functions and inlined (no $ref): some viewers do not resolve
+# references. They describe the shape; the bounds above are enforced by parse.
+
+_DRAFT_07 = "http://json-schema.org/draft-07/schema#"
+
+
+def _num(nullable: bool = False) -> dict:
+    return {"type": ["number", "null"]} if nullable else {"type": "number"}
+
+
+def _array(items: dict, n: int | None = None, min_items: int | None = None, nullable: bool = False) -> dict:
+    s: dict = {"type": ["array", "null"] if nullable else "array", "items": items}
+    if n is not None:
+        s["minItems"] = s["maxItems"] = n
+    elif min_items is not None:
+        s["minItems"] = min_items
+    return s
+
+
+def _obj(properties: dict, required: list[str] | None = None, nullable: bool = False, **extra) -> dict:
+    s = {"type": ["object", "null"] if nullable else "object", "properties": properties, **extra}
+    s["required"] = list(properties) if required is None else required
+    return s
+
+
+def _top(name: str, description: str, schema: dict) -> tuple[str, dict]:
+    return name, {"$schema": _DRAFT_07, "title": name, "description": description, **schema}
+
+
+def _matrix_schema(n: int, nullable: bool = False) -> dict:
+    return _array(_array(_num(), n), n, nullable=nullable)
+
+
+def _value_sigma(nullable_value: bool = True) -> dict:
+    return _obj({"value": _num(nullable_value), "sigma": _num(True)}, nullable=True)
+
+
+def _setup_schema() -> dict:
+    link = _obj({k: _num() for k in ("a", "alpha", "d", "theta_offset")}, description="standard DH link (m, rad)")
+    camera = _obj(
+        {
+            "width": {"type": "integer", "minimum": 1},
+            "height": {"type": "integer", "minimum": 1},
+            "K": _matrix_schema(3),
+            "dist": {**_array(_num()), "minItems": 4, "maxItems": 5},
+            "sigma": _obj({"f": _num(), "c": _num(), "dist": _num()}, nullable=True),
+        },
+        required=["width", "height", "K", "dist"],
+    )
+    hand_eye = _obj(
+        {"T_flange_camera": _matrix_schema(4), "sigma_rot": _num(), "sigma_trans": _num()},
+        required=["T_flange_camera"],
+        nullable=True,
+    )
+    return _obj(
+        {
+            "robot": _obj({"dh": _array(link, 6)}),
+            "camera": camera,
+            "hand_eye_prior": hand_eye,
+            "line_plane": _obj({"normal": _array(_num(), 3), "offset": _num()}),
+            "joint_sigma": _num(True),
+            "pixel_sigma": _num(True),
+        },
+        required=["robot", "camera", "line_plane"],
+    )
+
+
+def _detection_schema(fields: dict) -> dict:
+    return _obj({"stamp": _num(), "seq": {"type": "integer", "minimum": 0}, **fields})
+
+
+def _estimate_schema() -> dict:
+    vec3 = _array(_num(True), 3, nullable=True)
+    vec6 = _array(_num(True), 6, nullable=True)
+    stats = _obj(
+        {
+            "joint_states": {"type": "integer"},
+            "target_detections": {"type": "integer"},
+            "line_detections": {"type": "integer"},
+            "factors": {"type": "integer"},
+            "rms_reprojection_px": _num(True),
+        },
+        required=[],
+    )
+    return _obj(
+        {
+            "stamp": _num(),
+            "T_flange_camera": _matrix_schema(4, nullable=True),
+            "hand_eye_sigma": _obj({"rot": vec3, "trans": vec3}, nullable=True),
+            "time_offset": _value_sigma(),
+            "scale_error": _value_sigma(),
+            "rotation_error": _value_sigma(),
+            "intrinsics": _obj({"K": _matrix_schema(3), "dist": _array(_num())}, nullable=True),
+            "T_base_target": _matrix_schema(4, nullable=True),
+            "joint_offsets": _obj({"value": vec6, "sigma": vec6}, nullable=True),
+            "stats": stats,
+        },
+        # All keys: the contract writes null for what is not determined, never omits it.
+    )
+
+
+SCHEMAS: dict[str, tuple[str, dict]] = {
+    "setup": _top("eyesync.Setup", "Robot, camera and line description (eyesync contract v1)", _setup_schema()),
+    "joint_states": _top(
+        "eyesync.JointState",
+        "Joint angles (rad) at a robot sampling step",
+        _detection_schema({"position": _array(_num(), 6)}),
+    ),
+    "camera/target": _top(
+        "eyesync.TargetDetection",
+        "Board corners (px) and their target-frame points (m)",
+        _detection_schema(
+            {"corners": _array(_array(_num(), 2), min_items=4), "object_points": _array(_array(_num(), 3), min_items=4)}
+        ),
+    ),
+    "camera/line": _top(
+        "eyesync.LineDetection",
+        "Detected line centre pixels (px)",
+        _detection_schema({"points": _array(_array(_num(), 2), min_items=2)}),
+    ),
+    "estimate": _top("eyesync.Estimate", "The service's estimate; null where not yet observable", _estimate_schema()),
+}

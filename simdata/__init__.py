@@ -1,0 +1,1 @@
+"""Synthetic data with known truth, made from the same models the estimator uses."""

@@ -1,0 +1,16 @@
+import sys
+from pathlib import Path
+
+import pytest
+
+# Shared helpers (tests/jacobians.py) import as top-level modules.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "shared" / "examples"
+
+
+@pytest.fixture
+def examples_dir() -> Path:
+    if not EXAMPLES.is_dir():
+        pytest.skip(f"contract example logs not found at {EXAMPLES}")
+    return EXAMPLES
