@@ -21,7 +21,7 @@ from service.graph import (INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, Board
 from service.joint_buffer import JointBuffer
 from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               parse)
-from service.solver import levenberg_marquardt
+from service.solver import levenberg_marquardt, marginals
 
 log = logging.getLogger(__name__)
 
@@ -132,7 +132,7 @@ class Estimator:
         notes = {k: v for k, v in skipped.items() if v}
         problem = build_board_problem(spec, views)
         values, info = levenberg_marquardt(problem.graph, problem.values)
-        marginals = gtsam.Marginals(problem.graph, values)
+        cov = marginals(problem.graph, values)
         rms = reprojection_rms(spec, views, values)
         stats = {
             "joint_states": len(self.joints),
@@ -149,7 +149,7 @@ class Estimator:
                        "converged": info.converged},
         }
         stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
-        return make_estimate(spec, problem, values, marginals, stats, stamp, self.config.undetermined_ratio)
+        return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
 
 
 def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
