@@ -96,18 +96,14 @@ class Robot:
         Ts = self.link_transforms(q)
         T_bf = Ts[-1]
         R_bf, p_bf = T_bf[:3, :3], T_bf[:3, 3]
-        J = np.empty((6, 6))
+        W, V = np.empty((3, 6)), np.empty((3, 6))  # spatial twists (base frame) of each joint
         for i in range(6):
             # Joint i rotates about z of frame i-1 (the base for i = 0).
-            T_prev = Ts[i - 1] if i > 0 else np.eye(4)
-            z_b = T_prev[:3, 2]
-            o_b = T_prev[:3, 3]
-            # Spatial twist of the joint, moved into the flange frame.
-            w_f = R_bf.T @ z_b
-            v_f = R_bf.T @ np.cross(z_b, p_bf - o_b)
-            J[:3, i] = w_f
-            J[3:, i] = v_f
-        return T_bf, J
+            T_prev = Ts[i - 1] if i > 0 else _EYE4
+            W[:, i] = T_prev[:3, 2]
+            V[:, i] = _cross(T_prev[:3, 2], p_bf - T_prev[:3, 3])
+        # Moved into the flange frame.
+        return T_bf, np.vstack([R_bf.T @ W, R_bf.T @ V])
 
     def dh_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flange pose and its body Jacobian w.r.t. every DH parameter.
@@ -122,20 +118,20 @@ class Robot:
         """
         Ts = self.link_transforms(q)
         R_bf, p_bf = Ts[-1][:3, :3], Ts[-1][:3, 3]
-        J = np.zeros((6, 24))
+        J = np.empty((6, 24))
+        W, V = np.zeros((3, 24)), np.zeros((3, 24))  # spatial twists (base frame) of each parameter
         for i in range(6):
-            T_prev = Ts[i - 1] if i > 0 else np.eye(4)
+            T_prev = Ts[i - 1] if i > 0 else _EYE4
             z, o_prev = T_prev[:3, 2], T_prev[:3, 3]
             x, o = Ts[i][:3, 0], Ts[i][:3, 3]  # Tx(a) and Rx(alpha) act along x of frame i
-            twists = (
-                (z, np.cross(z, p_bf - o_prev)),  # theta: rotation about z_{i-1}
-                (np.zeros(3), z),  # d: translation along z_{i-1}
-                (np.zeros(3), x),  # a: translation along x_i
-                (x, np.cross(x, p_bf - o)),  # alpha: rotation about x_i through o_i
-            )
-            for k, (w, v) in enumerate(twists):
-                J[:3, 4 * i + k] = R_bf.T @ w
-                J[3:, 4 * i + k] = R_bf.T @ v
+            W[:, 4 * i] = z  # theta: rotation about z_{i-1} ...
+            V[:, 4 * i] = _cross(z, p_bf - o_prev)  # ... through o_{i-1}
+            V[:, 4 * i + 1] = z  # d: translation along z_{i-1}
+            V[:, 4 * i + 2] = x  # a: translation along x_i
+            W[:, 4 * i + 3] = x  # alpha: rotation about x_i ...
+            V[:, 4 * i + 3] = _cross(x, p_bf - o)  # ... through o_i
+        J[:3] = R_bf.T @ W
+        J[3:] = R_bf.T @ V
         return Ts[-1], J
 
     def ik(self, T_base_flange: np.ndarray, q0: np.ndarray, tol: float = 1e-12, max_iter: int = 100) -> np.ndarray | None:
@@ -156,6 +152,14 @@ class Robot:
                 dq *= 0.3 / step
             q = q + dq
         return None
+
+
+_EYE4 = np.eye(4)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product (``np.cross`` costs ~30 us on 3-vectors: it is on the factors' hot path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 # Order of the DH parameters of one link in a correction vector.

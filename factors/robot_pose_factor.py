@@ -32,12 +32,13 @@ def corrected_robot(robot: Robot, params: tuple[int, ...], c: np.ndarray | None)
 def pose_residual(robot: Robot, q: np.ndarray, params: tuple[int, ...], T_base_flange: gtsam.Pose3,
                   c: np.ndarray | None, jacobians: bool = False):
     """Residual (6,) and Jacobians w.r.t. ``T_base_flange`` (6, 6) and ``c`` (6, m)."""
-    T_fk, J = corrected_robot(robot, params, c).dh_jacobian(q)
+    rob = corrected_robot(robot, params, c)
+    if not jacobians:
+        return gtsam.Pose3.Logmap(gtsam.Pose3(rob.fk(q)).between(T_base_flange)), None, None
+    T_fk, J = rob.dh_jacobian(q)
     H_fk, H_bf, H_log = (np.empty((6, 6), order="F") for _ in range(3))
     delta = gtsam.Pose3(T_fk).between(T_base_flange, H_fk, H_bf)
     e = gtsam.Pose3.Logmap(delta, H_log)
-    if not jacobians:
-        return e, None, None
     return e, H_log @ H_bf, H_log @ H_fk @ J[:, list(params)]
 
 

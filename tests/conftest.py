@@ -1,4 +1,9 @@
+import os
 import sys
+
+# As the CLI does (clients/cli.py): BLAS threads only slow eyesync's small matrices down.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 from pathlib import Path
 
 import pytest

@@ -1,0 +1,100 @@
+"""Batch solve time of board logs, and the solver choice behind it.
+
+Measures, for simulated board logs of 5-40 views (Table-2 robot, 0.5 px):
+reading + validating the log, building the graph, eyesync's Python-driven LM
+(QR steps), the dense marginals, and the whole ``solve_log`` call (the wall time
+of ``eyesync solve`` without interpreter start). On the same graph it also runs
+GTSAM's own ``LevenbergMarquardtOptimizer`` (Cholesky and QR), which NOTES.md
+says is slowed by Values copies with Python factors.
+
+    python benchmarks/solve_time.py [--views 5 10 20 40] [--repeats 3] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: small matrices, no BLAS threads
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from clients.simfiles import write_simulation
+from service.batch import estimator_from_log, solve_log
+from service.graph import build_board_problem
+from service.solver import levenberg_marquardt, marginals
+from simdata.board import BoardScenario, simulate_board
+
+
+def gtsam_lm(graph, values, qr: bool) -> tuple[float, float | str]:
+    params = gtsam.LevenbergMarquardtParams()
+    if qr:
+        params.setLinearSolverType("MULTIFRONTAL_QR")
+    t0 = time.perf_counter()
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    except RuntimeError as err:
+        return time.perf_counter() - t0, f"failed: {str(err).strip().splitlines()[0]}"
+    return time.perf_counter() - t0, graph.error(result)
+
+
+def measure(views: int, repeats: int, tmp: Path) -> dict:
+    log = write_simulation(simulate_board(BoardScenario(robot="table2", n_views=views, seed=views)),
+                           tmp / f"board{views}.mcap")[0]
+    solve_s = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        solve_log(log)
+        solve_s.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    est = estimator_from_log(log)
+    read_s = time.perf_counter() - t0
+    spec = est.spec()
+    t0 = time.perf_counter()
+    problem = build_board_problem(spec, est.board_views()[0])
+    build_s = time.perf_counter() - t0
+    values, info = levenberg_marquardt(problem.graph, problem.values)
+    t0 = time.perf_counter()
+    marginals(problem.graph, values)
+    marg_s = time.perf_counter() - t0
+    chol_s, chol_err = gtsam_lm(problem.graph, problem.values, qr=False)
+    qr_s, qr_err = gtsam_lm(problem.graph, problem.values, qr=True)
+    return {
+        "views": views, "solve_log_s": float(np.median(solve_s)), "read_validate_s": read_s, "build_s": build_s,
+        "eyesync_lm_s": info.seconds, "eyesync_lm_iterations": info.iterations, "eyesync_lm_error": info.final_error,
+        "marginals_s": marg_s, "gtsam_lm_cholesky_s": chol_s, "gtsam_lm_cholesky_error": chol_err,
+        "gtsam_lm_qr_s": qr_s, "gtsam_lm_qr_error": qr_err,
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--views", type=int, nargs="+", default=[5, 10, 20, 40])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", default="benchmarks/results/solve_time.json")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = [measure(v, args.repeats, Path(tmp)) for v in args.views]
+    print("| views | solve_log (s) | read+validate | build | eyesync LM | marginals | GTSAM LM Cholesky | GTSAM LM QR |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        chol = f"{r['gtsam_lm_cholesky_s']:.3f}" + ("" if isinstance(r["gtsam_lm_cholesky_error"], float) else " (failed)")
+        qr = f"{r['gtsam_lm_qr_s']:.3f}" + ("" if isinstance(r["gtsam_lm_qr_error"], float) else " (failed)")
+        print(f"| {r['views']} | {r['solve_log_s']:.3f} | {r['read_validate_s']:.3f} | {r['build_s']:.3f} | "
+              f"{r['eyesync_lm_s']:.3f} ({r['eyesync_lm_iterations']} it) | {r['marginals_s']:.3f} | {chol} | {qr} |")
+    out = {"meta": {"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(), "python": platform.python_version()},
+           "rows": rows}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()
