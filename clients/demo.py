@@ -59,44 +59,42 @@ def run_board_demo(out_dir: str, seed: int = 1, views: int = 12) -> dict:
         print(f"| {name} | {ur:.5f} | {ut:.3f} | {'' if s is None else f'{s:.3f}'} |")
     print(f"\nrms reprojection {estimate['stats']['rms_reprojection_px']:.3f} px; "
           f"solved in {estimate['stats']['solver']['seconds']:.2f} s; Estimate -> {out / 'board.json'}")
-    plot = plot_residuals(estimator, estimate, out / "board_residuals.png")
+    plot = plot_summary(estimator, estimate, rows, out / "board_calibration.png")
     print(f"plot -> {plot}")
     return {"rows": rows, "estimate": str(out / "board.json"), "plot": str(plot), "truth": str(truth_path)}
 
 
-def plot_residuals(estimator, estimate: dict, path: Path) -> Path:
-    """Corner reprojection residuals of the solved calibration, per view, as arrows on the image."""
+def plot_summary(estimator, estimate: dict, rows: list, path: Path) -> Path:
+    """Two panels: hand-eye translation error per method; corner residuals against the noise model."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from factors.camera import Camera
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    names = [r[0].replace("OpenCV ", "") for r in rows]
+    errs = [r[2] for r in rows]
+    colors = ["#999999"] * (len(rows) - 1) + ["#1f77b4"]
+    ax1.bar(names, errs, color=colors)
+    sigma = rows[-1][3]
+    ax1.errorbar([len(rows) - 1], [errs[-1]], yerr=[[0], [3 * sigma]], fmt="none", ecolor="k", capsize=4,
+                 label="eyesync + 3 sigma reported")
+    ax1.set_ylabel("hand-eye translation error (mm)")
+    ax1.set_title("X = T_flange_camera vs truth (Table-2 robot)")
+    ax1.legend()
+    ax1.tick_params(axis="x", rotation=30)
 
-    spec = estimator.spec()
-    views, _ = estimator.board_views()
-    intr = estimate["intrinsics"]
-    cam = Camera(spec.camera.width, spec.camera.height, np.asarray(intr["K"]), np.asarray(intr["dist"]))
-    robot = spec.robot
-    offsets = estimate["joint_offsets"]["value"]
-    robot = robot.with_joint_offsets(np.array([o or 0.0 for o in offsets]))
-    X = np.asarray(estimate["T_flange_camera"])
-    T_bt = np.asarray(estimate["T_base_target"])
-    fig, ax = plt.subplots(figsize=(8, 6))
-    scale = 100.0
-    for v in views:
-        T_ct = np.linalg.inv(robot.fk(v.q) @ X) @ T_bt
-        p = v.object_points @ T_ct[:3, :3].T + T_ct[:3, 3]
-        r = v.corners - cam.project(p)
-        ax.quiver(v.corners[:, 0], v.corners[:, 1], r[:, 0] * scale, r[:, 1] * scale, angles="xy",
-                  scale_units="xy", scale=1, width=0.002)
-    ax.set_xlim(0, cam.width)
-    ax.set_ylim(cam.height, 0)
-    ax.set_aspect("equal")
-    ax.set_title(f"corner residuals x{scale:.0f} after calibration "
-                 f"(rms {estimate['stats']['rms_reprojection_px']:.2f} px, {len(views)} views)")
-    ax.set_xlabel("u (px)")
-    ax.set_ylabel("v (px)")
+    from service.estimator import reprojection_residuals
+
+    spec, views, values = estimator.last_solution
+    res = np.concatenate(reprojection_residuals(spec, views, values)).ravel()
+    s = spec.pixel_sigma
+    ax2.hist(res, bins=40, density=True, color="#1f77b4", alpha=0.7, label="corner residuals (u and v)")
+    x = np.linspace(-4 * s, 4 * s, 200)
+    ax2.plot(x, np.exp(-0.5 * (x / s) ** 2) / (s * np.sqrt(2 * np.pi)), "k", label=f"noise model, sigma {s} px")
+    ax2.set_xlabel("px")
+    ax2.set_title(f"after calibration: rms {estimate['stats']['rms_reprojection_px']:.2f} px, {len(views)} views")
+    ax2.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -56,6 +56,7 @@ class Estimator:
         self.rejections = RejectionCounter()
         self._target_seqs: set[int] = set()
         self._line_seqs: set[int] = set()
+        self.last_solution = None  # (spec, views, values) of the last solve(), for plots and diagnostics
 
     # -- intake ---------------------------------------------------------------------------------
 
@@ -134,6 +135,7 @@ class Estimator:
         values, info = levenberg_marquardt(problem.graph, problem.values)
         cov = marginals(problem.graph, values)
         rms = reprojection_rms(spec, views, values)
+        self.last_solution = (spec, views, values)
         stats = {
             "joint_states": len(self.joints),
             "target_detections": len(self.targets),
@@ -152,16 +154,18 @@ class Estimator:
         return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
 
 
-def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
-    """RMS corner reprojection error (px) over all views, without robust weights."""
+def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> list[np.ndarray]:
+    """Corner residuals (N_i, 2) px of each view at ``values``, without robust weights."""
     theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
     X, T_bt = values.atPose3(X_KEY), values.atPose3(TARGET_KEY)
-    sq, n = 0.0, 0
-    for i, v in enumerate(views):
-        e, _ = board_residual(v.corners, v.object_points, X, values.atPose3(flange_key(i)), T_bt, theta, spec.camera.skew)
-        sq += float(e @ e)
-        n += len(v.corners)
-    return float(np.sqrt(sq / max(n, 1)))
+    return [board_residual(v.corners, v.object_points, X, values.atPose3(flange_key(i)), T_bt, theta,
+                           spec.camera.skew)[0].reshape(-1, 2) for i, v in enumerate(views)]
+
+
+def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
+    """RMS corner reprojection error (px, per corner) over all views."""
+    r = np.concatenate(reprojection_residuals(spec, views, values)) if views else np.zeros((0, 2))
+    return float(np.sqrt((r**2).sum() / max(len(r), 1)))
 
 
 __all__ = ["Estimator", "EstimatorConfig", "OFFSETS_KEY"]
