@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -113,7 +114,7 @@ def run_trial(config: dict, seed: int) -> dict:
     estimate = estimator.solve()
     solve_s = time.perf_counter() - t0
     if estimate["T_flange_camera"] is None:
-        raise EyesyncError(f"eyesync left the hand-eye undetermined: {estimate['stats']['undetermined']}")
+        raise EyesyncError(f"eyesync left the hand-eye undetermined: {estimate['stats']['undetermined']['T_flange_camera']}")
     X_true = np.asarray(sim.truth["T_flange_camera"])
     X_est = np.asarray(estimate["T_flange_camera"])
     errors = {name: list(hand_eye_errors(T, X_true)) for name, T in opencv_baselines(estimator).items()}
@@ -290,11 +291,17 @@ the bound to compare RMSE with. CRB (fixed) is the bound if the kinematics were 
 DH corrections fitted). sigma is eyesync's mean reported 1-sigma (sqrt of the trace of the
 translation block of its hand-eye covariance, resp. sqrt(2 tr) of the rotation block). NEES is
 eyesync's mean e^T C^-1 e with e = [Log(R_est R_true^T), t_est - t_true] in the flange frame and C
-its reported covariance (6 for an honest covariance). fail counts trials that raised (they are left
-out of every mean). Note that the joint bias mu_A is not in the CRB (a bias, not noise): part of it
-(joints 1 and 6) cannot be told from the board pose and the hand-eye, so eyesync's error exceeds
-the bound there. delta_B = 0 means noiseless corners; the Setup then declares 0.05 px, so the bound
-is that of 0.05 px noise.
+its reported covariance (6 for an honest covariance). fail counts the trials that raised or where
+eyesync declared the hand-eye undetermined (listed under Failures); a failed trial is left out of
+every mean, OpenCV's included, so all columns are over the same trials.
+
+Reading notes. The CRB with priors is a Bayesian bound: it holds on average over truths drawn from
+the priors. On the nominal robot the true DH corrections are exactly the priors' mean (zero), so
+eyesync's RMSE can sit below the model CRB, and its NEES below 6, without anything being wrong. The
+joint bias mu_A is not in the CRB (a bias, not noise), and part of it (joints 1 and 6) cannot be told
+from the board pose and the hand-eye, so for mu_A > 0 eyesync's errors exceed the bound and its NEES
+is large. delta_B = 0 means noiseless corners; the Setup then declares 0.05 px, so the bound is
+that of 0.05 px noise.
 """
 
 
@@ -418,23 +425,25 @@ def run_all(configs: list[dict], trials: int, jobs: int) -> list[list[dict]]:
 
 
 def _git_describe() -> str:
+    """HEAD, and a digest of the uncommitted changes to tracked files if there are any."""
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=10, check=True).stdout
+
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
-                               text=True, timeout=10)
-        return f"git {head.stdout.strip()}" + (" with uncommitted changes" if dirty.stdout.strip() else "")
+        head, diff = git("rev-parse", "--short", "HEAD").strip(), git("diff", "HEAD")
     except (OSError, subprocess.SubprocessError):
         return "git: unknown"
+    return f"git {head}" + (f" + uncommitted changes (diff sha1 {hashlib.sha1(diff.encode()).hexdigest()[:10]})" if diff else "")
 
 
-def metadata(argv: list[str], args: argparse.Namespace, configs: list[dict], runtime_s: float) -> dict:
+def metadata(argv: list[str], args: argparse.Namespace, configs: list[dict], runtime_s: float, git: str) -> dict:
     from service.estimator import EstimatorConfig
 
     nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {"command": "python benchmarks/handeye_sensitivity.py " + shlex.join(argv),
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, Python {platform.python_version()}",
-            "nproc": nproc, "jobs": args.jobs, "git": _git_describe(), "trials": args.trials,
+            "nproc": nproc, "jobs": args.jobs, "git": git, "trials": args.trials,
             "grid": {"robots": args.robots, "mu_A_deg": args.mu_a, "delta_B_px": args.delta_b, "eta": args.eta},
             "seed_rule": "1000 * config_index + trial", "estimator_config": dataclasses.asdict(EstimatorConfig()),
             "runtime_s": runtime_s, "failures": sum(c["failures"] for c in configs),
@@ -448,10 +457,11 @@ def main(argv: list[str] | None = None) -> dict:
     if str(REPO) not in sys.path:
         sys.path.insert(0, str(REPO))
     configs = grid(args)
+    git = _git_describe()  # the code the workers import, taken before they start
     t0 = time.perf_counter()
     trial_results = run_all(configs, args.trials, args.jobs)
     records = [aggregate(c, r) for c, r in zip(configs, trial_results)]
-    result = {"meta": metadata(argv, args, records, time.perf_counter() - t0), "configs": records,
+    result = {"meta": metadata(argv, args, records, time.perf_counter() - t0, git), "configs": records,
               "checks": evaluate_checks(records)}
     report = markdown_report(result)
     for path, text in ((args.json, json.dumps(result, indent=1)), (args.markdown, report)):

@@ -37,6 +37,35 @@ def _cmd_simdata_board(args) -> int:
     return 0
 
 
+def _cmd_simdata_line(args) -> int:
+    from clients.simfiles import write_simulation
+    from simdata.line import LineScenario, simulate_line
+
+    scenario = LineScenario(robot=args.robot, seed=args.seed, time_offset=args.time_offset, speed=args.speed,
+                            laps=args.laps, test_motion=not args.no_test_motion,
+                            n_board_views=0 if args.no_board else args.views, outlier_fraction=args.outliers,
+                            layout=args.layout)
+    sim = simulate_line(scenario)
+    log_path, truth_path = write_simulation(sim, args.out, args.truth)
+    n_lines = sum(1 for topic, _, _ in sim.messages if topic == "camera/line")
+    print(f"wrote {log_path} ({scenario.n_board_views} board views, {n_lines} line images, {args.laps} laps, "
+          f"{args.robot} robot, layout {args.layout}) and {truth_path}")
+    return 0
+
+
+def _cmd_simdata_moving_board(args) -> int:
+    from clients.simfiles import write_simulation
+    from simdata.line import MovingBoardScenario, simulate_moving_board
+
+    scenario = MovingBoardScenario(robot=args.robot, seed=args.seed, time_offset=args.time_offset,
+                                   duration=args.duration)
+    sim = simulate_moving_board(scenario)
+    log_path, truth_path = write_simulation(sim, args.out, args.truth)
+    print(f"wrote {log_path} ({sim.truth['eta']} board images over {args.duration:g} s, {args.robot} robot) "
+          f"and {truth_path}")
+    return 0
+
+
 def _cmd_export(args) -> int:
     from clients.export import to_opencv_yaml, to_urdf
 
@@ -84,6 +113,30 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--refine-intrinsics", action="store_true", help="Setup carries intrinsics sigmas")
     b.add_argument("--seed", type=int, default=0)
     b.set_defaults(func=_cmd_simdata_board)
+
+    ln = sds.add_parser("line", help="Lange & Hirzinger's three phases: board views, test motion, line following")
+    ln.add_argument("--out", required=True, help="LOG.mcap to write (truth beside it as LOG.truth.json)")
+    ln.add_argument("--truth", help="truth JSON path")
+    ln.add_argument("--robot", choices=["nominal", "table2"], default="nominal", help="the TRUE kinematics")
+    ln.add_argument("--seed", type=int, default=0)
+    ln.add_argument("--time-offset", type=float, default=0.010, help="camera clock offset dt (s)")
+    ln.add_argument("--speed", type=float, default=0.7, help="line following speed (m/s)")
+    ln.add_argument("--laps", type=int, default=1, help="line following runs, back and forth")
+    ln.add_argument("--views", type=int, default=8, help="static board views of phase 1")
+    ln.add_argument("--no-test-motion", action="store_true", help="skip phase 2")
+    ln.add_argument("--no-board", action="store_true", help="skip phase 1")
+    ln.add_argument("--outliers", type=float, default=0.0, metavar="FRACTION", help="fraction of gross line outliers")
+    ln.add_argument("--layout", type=int, default=0, help="which line curve")
+    ln.set_defaults(func=_cmd_simdata_line)
+
+    mb = sds.add_parser("moving-board", help="the robot moving continuously in front of the board")
+    mb.add_argument("--out", required=True, help="LOG.mcap to write (truth beside it as LOG.truth.json)")
+    mb.add_argument("--truth", help="truth JSON path")
+    mb.add_argument("--robot", choices=["nominal", "table2"], default="nominal", help="the TRUE kinematics")
+    mb.add_argument("--seed", type=int, default=0)
+    mb.add_argument("--time-offset", type=float, default=0.010, help="camera clock offset dt (s)")
+    mb.add_argument("--duration", type=float, default=30.0, help="length of the run (s)")
+    mb.set_defaults(func=_cmd_simdata_moving_board)
 
     e = sub.add_parser("export", help="turn an Estimate into a URDF joint or an OpenCV YAML")
     e.add_argument("estimate", help="Estimate JSON (from eyesync solve)")

@@ -134,6 +134,50 @@ class Robot:
         J[3:] = R_bf.T @ V
         return Ts[-1], J
 
+    def link_transforms_batch(self, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+        """``T_base_i`` for many joint vectors: ``q`` (M, 6) rad -> (M, 6, 4, 4).
+
+        ``delta`` (24,) are DH corrections (``DH_PARAMS`` per link) applied on the fly.
+        """
+        q = np.asarray(q, dtype=float)
+        M = len(q)
+        d = np.zeros((6, 4)) if delta is None else np.asarray(delta, dtype=float).reshape(6, 4)
+        out = np.empty((M, 6, 4, 4))
+        T = np.broadcast_to(_EYE4, (M, 4, 4))
+        for i, link in enumerate(self.links):
+            th = q[:, i] + link.theta_offset + d[i, 0]
+            dd, a, al = link.d + d[i, 1], link.a + d[i, 2], link.alpha + d[i, 3]
+            ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+            A = np.zeros((M, 4, 4))
+            A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * ca, st * sa, a * ct
+            A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * ca, -ct * sa, a * st
+            A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, dd
+            A[:, 3, 3] = 1.0
+            T = T @ A
+            out[:, i] = T
+        return out
+
+    def dh_jacobian_batch(self, q: np.ndarray, delta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``dh_jacobian`` for many joint vectors: ``T`` (M, 4, 4) and ``J`` (M, 6, 24)."""
+        Ts = self.link_transforms_batch(q, delta)
+        M = len(Ts)
+        R, p = Ts[:, 5, :3, :3], Ts[:, 5, :3, 3]
+        W, V = np.zeros((M, 3, 24)), np.zeros((M, 3, 24))
+        for i in range(6):
+            if i == 0:
+                z, o_prev = np.broadcast_to([0.0, 0.0, 1.0], (M, 3)), np.zeros((M, 3))
+            else:
+                z, o_prev = Ts[:, i - 1, :3, 2], Ts[:, i - 1, :3, 3]
+            x, o = Ts[:, i, :3, 0], Ts[:, i, :3, 3]
+            W[:, :, 4 * i] = z
+            V[:, :, 4 * i] = np.cross(z, p - o_prev)
+            V[:, :, 4 * i + 1] = z
+            V[:, :, 4 * i + 2] = x
+            W[:, :, 4 * i + 3] = x
+            V[:, :, 4 * i + 3] = np.cross(x, p - o)
+        Rt = np.swapaxes(R, 1, 2)
+        return Ts[:, 5], np.concatenate([Rt @ W, Rt @ V], axis=1)
+
     def ik(self, T_base_flange: np.ndarray, q0: np.ndarray, tol: float = 1e-12, max_iter: int = 100) -> np.ndarray | None:
         """Numerical inverse kinematics near ``q0`` (damped Gauss-Newton on SE(3)).
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from service.line_problem import DA_KEY, DT_KEY, DZ_KEY
 from service.graph import INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, Problem, ProblemSpec, param_name
 
 
@@ -55,19 +56,40 @@ def make_estimate(spec: ProblemSpec, problem: Problem, values: gtsam.Values, mar
         est["hand_eye_sigma"] = {"rot": s[:3].tolist(), "trans": s[3:].tolist()}
         est["hand_eye_covariance"] = C.tolist()
 
-    for name in ("time_offset", "scale_error", "rotation_error"):
-        reason = {"time_offset": "no camera images taken while the robot moved",
-                  "scale_error": "no line detections", "rotation_error": "no line detections"}[name]
-        est[name] = _unknown(reason, undetermined, name)
+    for name, key in (("time_offset", DT_KEY), ("scale_error", DZ_KEY), ("rotation_error", DA_KEY)):
+        if values.exists(key):
+            est[name] = _scalar(name, key, problem, values, marginals, ratio, undetermined)
+        else:
+            reason = {"time_offset": "no camera images taken while the robot moved",
+                      "scale_error": "no line detections", "rotation_error": "no line detections"}[name]
+            est[name] = _unknown(reason, undetermined, name)
 
     est["intrinsics"] = _intrinsics(spec, problem, values, marginals, ratio, undetermined)
     est["intrinsics"]["image_size"] = {"width": spec.camera.width, "height": spec.camera.height}
-    est["T_base_target"] = values.atPose3(TARGET_KEY).matrix().tolist()
+    est["T_base_target"] = values.atPose3(TARGET_KEY).matrix().tolist() if values.exists(TARGET_KEY) else None
     est["joint_offsets"], est["dh_corrections"] = _joint_offsets(problem, values, marginals, ratio, undetermined)
     stats = dict(stats)
     stats["undetermined"] = undetermined
     est["stats"] = stats
     return est
+
+
+_WHAT = {
+    "time_offset": "the camera images seen while moving (a lateral motion across the line, or board images in motion)",
+    "scale_error": "line images at varying lateral positions of the line (the test motion across the line)",
+    "rotation_error": "line points seen at several image rows while moving along the line",
+}
+
+
+def _scalar(name, key, problem, values, marginals, ratio, undetermined) -> dict:
+    v = float(values.atVector(key)[0])
+    s = float(np.sqrt(marginals.marginalCovariance(key)[0, 0]))
+    r = s / float(problem.prior_sigmas[key][0])
+    if r > ratio:
+        undetermined[name] = (f"this data does not determine it (posterior/prior sigma {r:.2f}); "
+                              f"it needs {_WHAT[name]}")
+        return {"value": None, "sigma": None}
+    return {"value": v, "sigma": s}
 
 
 def _intrinsics(spec, problem, values, marginals, ratio, undetermined) -> dict:

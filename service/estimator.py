@@ -7,6 +7,7 @@ validated at that boundary: a bad one is counted by reason and never used.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -21,6 +22,8 @@ from service.graph import (INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, Board
 from service.joint_buffer import JointBuffer
 from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               parse)
+from service.dense_solver import levenberg_marquardt_dense
+from service.line_problem import LineConfig, build_line_data
 from service.solver import levenberg_marquardt, marginals
 
 log = logging.getLogger(__name__)
@@ -42,6 +45,8 @@ class EstimatorConfig:
     static_rate: float = 1e-3  # rad/s: slower than this, a view counts as taken standing still
     init_method: str = "PARK"  # OpenCV hand-eye method for the initial value
     undetermined_ratio: float = 0.5  # posterior sigma / prior sigma above this: the data did not determine it
+    min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
+    line: LineConfig = dataclasses.field(default_factory=LineConfig)
 
 
 class Estimator:
@@ -132,8 +137,12 @@ class Estimator:
         views, skipped = self.board_views()
         notes = {k: v for k, v in skipped.items() if v}
         problem = build_board_problem(spec, views)
-        values, info = levenberg_marquardt(problem.graph, problem.values)
-        cov = marginals(problem.graph, values)
+        values, info = levenberg_marquardt(problem.graph, problem.values) if views else (problem.values, None)
+        stats_extra: dict = {}
+        if self.lines:
+            problem, values, cov, info, stats_extra = self._solve_with_lines(spec, views, values)
+        else:
+            cov = marginals(problem.graph, values)
         rms = reprojection_rms(spec, views, values)
         self.last_solution = (spec, views, values)
         stats = {
@@ -144,15 +153,43 @@ class Estimator:
             "rms_reprojection_px": rms,
             "views_used": len(views),
             "views_skipped": notes,
+            **stats_extra,
             "rejected": self.rejections.as_dict(),
             "joint_state_gaps": self.joints.gaps,
             "solver": {"iterations": info.iterations, "seconds": round(info.seconds, 4),
                        "initial_error": info.initial_error, "final_error": info.final_error,
-                       "converged": info.converged},
+                       "converged": info.converged} if info else None,
         }
         stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
         return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
 
+    def _solve_with_lines(self, spec: ProblemSpec, views: list[BoardView], board_values: gtsam.Values):
+        """Board solution first (it fixes X and the intrinsics), then everything jointly with the lines."""
+        # Joint sigma floored for the dense normal equations (information 1e12+ beside 1e2 breaks Cholesky).
+        dense_spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma))
+        problem = build_board_problem(dense_spec, views)
+        values = gtsam.Values(board_values)
+        theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
+        c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
+        setup = self.setup
+        data = build_line_data(dense_spec, problem.kinematic_params, self.lines,
+                               (self.joints.stamps, self.joints.positions), theta, values.atPose3(X_KEY).matrix(), c,
+                               setup.line_plane_normal, setup.line_plane_offset, self.config.line,
+                               self.config.robust, self.config.robust_k)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(problem.graph)
+        graph.push_back(data.priors)
+        for key, v in data.initial.items():
+            values.insert(key, v)
+        problem.graph = graph
+        problem.prior_sigmas.update(data.prior_sigmas)
+        res = levenberg_marquardt_dense(graph, values, [data.block])
+        ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
+        n_pts = len(data.block.system.images.rays)
+        stats = {"line_detections_used": data.used, "line_detections_skipped": data.skipped,
+                 "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
+                 "line_reference_length_m": data.block.system.curve.length}
+        return problem, res.values, res.marginals, res.info, stats
 
 def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> list[np.ndarray]:
     """Corner residuals (N_i, 2) px of each view at ``values``, without robust weights."""
@@ -163,7 +200,9 @@ def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gt
 
 
 def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
-    """RMS corner reprojection error (px, per corner) over all views."""
+    """RMS corner reprojection error (px, per corner) over all views (None without views)."""
+    if not views:
+        return None
     r = np.concatenate(reprojection_residuals(spec, views, values)) if views else np.zeros((0, 2))
     return float(np.sqrt((r**2).sum() / max(len(r), 1)))
 

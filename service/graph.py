@@ -123,8 +123,8 @@ def initial_hand_eye(spec: ProblemSpec, views: list[BoardView], T_camera_target:
 
 def build_board_problem(spec: ProblemSpec, views: list[BoardView]) -> Problem:
     """Graph and initial values of the board calibration (no solve)."""
-    if not views:
-        raise EyesyncError("no board views to calibrate from")
+    if not views and spec.hand_eye_prior is None:
+        raise EyesyncError("no board views and no hand_eye_prior: nothing fixes the hand-eye")
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     prior_sigmas: dict[int, np.ndarray] = {}
@@ -133,7 +133,8 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView]) -> Problem:
     X0 = initial_hand_eye(spec, views, T_ct)
     T_bf0 = [spec.robot.fk(v.q) for v in views]
     values.insert(X_KEY, gtsam.Pose3(X0))
-    values.insert(TARGET_KEY, gtsam.Pose3(board_pose_in_base(T_bf0, X0, T_ct)))
+    if views:
+        values.insert(TARGET_KEY, gtsam.Pose3(board_pose_in_base(T_bf0, X0, T_ct)))
 
     # Hand-eye prior: the Setup's, or a weak one so that a degenerate view set stays solvable
     # and shows up as "undetermined" (posterior ~ prior) instead of as a singular system.

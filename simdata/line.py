@@ -55,7 +55,6 @@ from factors.kinematics import KR6_R900_NOMINAL, ROBOTS, Robot
 from simdata.board import (
     BOARD_SQUARE_M,
     JOINT_LATENCY_S,
-    JOINT_LIMIT_RAD,
     MIN_SINGULAR_VALUE,
     T_BASE_TARGET_TRUE,
     T_FLANGE_CAMERA_TRUE,
@@ -266,6 +265,12 @@ def fk_batch(robot: Robot, q: np.ndarray) -> np.ndarray:
     return _link_frames_batch(robot, q)[-1]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays (``np.cross`` costs ~20 us a call in overhead)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _flange_jacobian_batch(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """As ``Robot.flange_jacobian`` for (N, 6) angles: poses (N, 4, 4), body Jacobians (N, 6, 6), link frames."""
     frames = _link_frames_batch(robot, q)
@@ -278,7 +283,7 @@ def _flange_jacobian_batch(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.
         else:
             z, o = frames[i - 1][:, :3, 2], frames[i - 1][:, :3, 3]
         J[:, :3, i] = np.einsum("nji,nj->ni", R, z)
-        J[:, 3:, i] = np.einsum("nji,nj->ni", R, np.cross(z, p - o))
+        J[:, 3:, i] = np.einsum("nji,nj->ni", R, _cross(z, p - o))
     return T, J, frames
 
 
@@ -295,7 +300,8 @@ def _pose_error(T: np.ndarray, T_target: np.ndarray) -> np.ndarray:
     return np.hstack([scale[:, None] * vee, v])
 
 
-def _ik_batch(robot: Robot, T_target: np.ndarray, q_seed: np.ndarray, max_iter: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def _ik_batch(robot: Robot, T_target: np.ndarray, q_seed: np.ndarray,
+              max_iter: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """Newton IK for many poses at once from nearby seeds.
 
     Parameters
@@ -346,7 +352,7 @@ def _nearest_branch(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def _check_configurations(robot: Robot, q: np.ndarray, floor_z: float, what: str) -> None:
-    """Raise ``EyesyncError`` unless every row of ``q`` (N, 6) is within limits, well conditioned and above the table."""
+    """Raise ``EyesyncError`` unless every row of ``q`` (N, 6) is in limits, well conditioned, above the table."""
     if np.any(np.abs(q) >= JOINT_LIMITS_RAD):
         raise EyesyncError(f"{what}: a joint leaves its limits")
     _, J, frames = _flange_jacobian_batch(robot, q)
@@ -609,7 +615,7 @@ def line_rows(camera: Camera, n_rows: int) -> np.ndarray:
 
 
 def _render_line(camera: Camera, T_base_camera: np.ndarray, curve: LineCurve, rows_v: np.ndarray,
-                 coarse_step: int = 50, radius: float = 0.12) -> np.ndarray:
+                 coarse_step: int = 50) -> np.ndarray:
     """Noise-free line points: where the physical polyline crosses each image row.
 
     The dense polyline near the camera is projected with the true camera; on each
@@ -626,6 +632,8 @@ def _render_line(camera: Camera, T_base_camera: np.ndarray, curve: LineCurve, ro
     """
     xy = curve.dense_xy
     c = T_base_camera[:3, 3]
+    # Only the polyline under the image footprint (half its diagonal, with 50 % to spare) is projected.
+    radius = 1.5 * abs(c[2] - curve.z) * np.hypot(camera.width, camera.height) / (2.0 * camera.K[0, 0]) + 0.01
     near = np.flatnonzero(np.hypot(*(xy[::coarse_step] - c[:2]).T) < radius)
     if near.size == 0:
         return np.zeros((0, 2))
@@ -817,6 +825,8 @@ def _joint_offsets_true(robot: Robot) -> list[float]:
 
 def _board_corners(robot: Robot, q: np.ndarray, camera: Camera, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Corners (N, 48, 2) of the board seen at TRUE angles ``q`` (N, 6) through ``X``, plus ``sigma`` px noise."""
+    if len(q) == 0:
+        return np.zeros((0, len(board_object_points()), 2))
     T_camera_target = np.linalg.inv(fk_batch(robot, q) @ T_FLANGE_CAMERA_TRUE) @ T_BASE_TARGET_TRUE
     p_target = board_object_points()
     p_camera = np.einsum("nij,mj->nmi", T_camera_target[:, :3, :3], p_target) + T_camera_target[:, None, :3, 3]
@@ -1097,22 +1107,24 @@ class MovingBoardScenario:
 
 
 def _look_at_batch(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
-    """Rotations (N, 3, 3) with z from ``p_eye`` to ``p_aim`` (N, 3), x near ``x_hint`` (3,) turned by ``roll_rad`` (N,)."""
+    """Rotations (N, 3, 3): z from ``p_eye`` to ``p_aim`` (N, 3), x near ``x_hint`` (3,) turned by ``roll_rad`` (N,)."""
     z = p_aim - p_eye
     z /= np.linalg.norm(z, axis=1, keepdims=True)
     x = x_hint - (z @ x_hint)[:, None] * z
     x /= np.linalg.norm(x, axis=1, keepdims=True)
-    R = np.stack([x, np.cross(z, x), z], axis=2)
+    R = np.stack([x, _cross(z, x), z], axis=2)
     return R @ _rot_z_batch(roll_rad)
 
 
 def _orbit_path(rng: np.random.Generator, duration: float) -> _CameraPath:
     """A smooth random camera path above the board, always looking at (near) its centre.
 
-    Tilt from the board normal 13-37 deg, azimuth swinging up to +-100 deg about
-    a random direction on the far side of the board, roll +-30-60 deg, distance
-    0.30-0.42 m, each a sinusoid of a random 6-15 s period and phase; local
-    time is warped by quintic 1 s ramps so the robot starts and ends at rest.
+    Tilt from the board normal 12-32 deg, azimuth swinging up to +-100 deg about
+    a random direction on the far side of the board, roll +-8-15 deg about the
+    board's long side along the image x axis (the board fills most of the image
+    at 0.46-0.54 m, so it has to stay aligned), each a sinusoid of a random 6-15 s
+    period and phase; local time is warped by quintic 1 s ramps so the robot
+    starts and ends at rest.
     """
     p_target = board_object_points()
     centre = T_BASE_TARGET_TRUE[:3, :3] @ p_target.mean(axis=0) + T_BASE_TARGET_TRUE[:3, 3]
@@ -1120,8 +1132,8 @@ def _orbit_path(rng: np.random.Generator, duration: float) -> _CameraPath:
     phases = rng.uniform(-np.pi, np.pi, size=6)
     az_c = rng.uniform(np.deg2rad(-30.0), np.deg2rad(30.0))
     az_a = rng.uniform(np.deg2rad(60.0), np.deg2rad(100.0))
-    roll_c = rng.uniform(-np.pi / 2, np.pi / 2)
-    roll_a = rng.uniform(np.deg2rad(30.0), np.deg2rad(60.0))
+    roll_c = rng.choice([0.0, np.pi]) + rng.uniform(np.deg2rad(-5.0), np.deg2rad(5.0))
+    roll_a = rng.uniform(np.deg2rad(8.0), np.deg2rad(15.0))
     ramp = 1.0
 
     def warp(tau: np.ndarray) -> np.ndarray:
@@ -1134,15 +1146,15 @@ def _orbit_path(rng: np.random.Generator, duration: float) -> _CameraPath:
 
     def T_base_camera(tau: np.ndarray) -> np.ndarray:
         w = 2.0 * np.pi * warp(np.asarray(tau, dtype=float))[:, None] / periods + phases  # (N, 6)
-        tilt = np.deg2rad(25.0) + np.deg2rad(12.0) * np.sin(w[:, 0])
+        tilt = np.deg2rad(22.0) + np.deg2rad(10.0) * np.sin(w[:, 0])
         azimuth = az_c + az_a * np.sin(w[:, 1])
         roll = roll_c + roll_a * np.sin(w[:, 2])
-        distance = 0.36 + 0.06 * np.sin(w[:, 3])
+        distance = 0.50 + 0.04 * np.sin(w[:, 3])
         direction = np.column_stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
         p_eye = centre + distance[:, None] * direction  # above the board face (base z up)
         p_aim = centre + 0.015 * np.column_stack([np.sin(w[:, 4]), np.sin(w[:, 5]), np.zeros(len(w))])
         T = np.zeros((len(w), 4, 4))
-        T[:, :3, :3] = _look_at_batch(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll)
+        T[:, :3, :3] = _look_at_batch(p_eye, p_aim, T_BASE_TARGET_TRUE[:3, 0], roll)
         T[:, :3, 3] = p_eye
         T[:, 3, 3] = 1.0
         return T

@@ -1,0 +1,102 @@
+"""The flange pose at an image's exposure, ``stamp + dt``, from the joint states around it.
+
+Interpolation is in joint space, by a cubic Hermite spline through the sampled
+joint angles with finite-difference tangents (Catmull-Rom on the actual
+stamps). Why joint space: the joints are what the controller samples and
+interpolates, FK is exact on whatever joint path we take, and the time
+derivative is simply ``J(q) qdot``. Why cubic: linear interpolation has an
+error ``a h^2 / 8``; at 250 Hz and 1.6 m/s^2 (0.7 m/s on a 0.3 m radius) that is
+3 um, a 5 us time error; the cubic's is far below (see tests/test_exposure.py).
+
+Contract: a camera message stamped ``t`` was exposed at robot time ``t + dt``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from factors.errors import EyesyncError
+from factors.kinematics import Robot
+
+
+def interpolate_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray):
+    """Joint angles and rates at times ``t`` by cubic Hermite interpolation.
+
+    Parameters
+    ----------
+    stamps : ndarray, shape (K,)
+        Sorted joint-state stamps (s).
+    positions : ndarray, shape (K, 6)
+        Joint angles (rad).
+    t : ndarray, shape (M,)
+        Query times (s), each inside ``[stamps[0], stamps[-1]]``.
+
+    Returns
+    -------
+    q, qdot : ndarray, shape (M, 6)
+        rad and rad/s.
+    idx, w : ndarray, shape (M, 4)
+        The samples ``k-1 .. k+2`` used and their weights in ``q`` (for noise propagation).
+    """
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    K = len(stamps)
+    k = np.searchsorted(stamps, t, side="right") - 1
+    if np.any(k < 0) or np.any(t > stamps[-1]):
+        raise EyesyncError("an exposure time lies outside the joint states received")
+    k = np.minimum(k, K - 2)
+    km, kp = np.maximum(k - 1, 0), np.minimum(k + 2, K - 1)
+    t0, t1 = stamps[k], stamps[k + 1]
+    h = t1 - t0
+    s = ((t - t0) / h)[:, None]
+    # Tangents (rad per unit s) from the neighbours (Catmull-Rom on the actual stamps).
+    a0 = (h / (stamps[k + 1] - stamps[km]))[:, None]
+    a1 = (h / (stamps[kp] - stamps[k]))[:, None]
+    q0, q1 = positions[k], positions[k + 1]
+    m0 = (q1 - positions[km]) * a0
+    m1 = (positions[kp] - q0) * a1
+    s2, s3 = s * s, s * s * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
+    q = h00 * q0 + h10 * m0 + h01 * q1 + h11 * m1
+    d00, d10, d01, d11 = 6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s
+    qdot = (d00 * q0 + d10 * m0 + d01 * q1 + d11 * m1) / h[:, None]
+    idx = np.column_stack([km, k, k + 1, kp])
+    w = np.column_stack([-h10[:, 0] * a0[:, 0], h00[:, 0] - h11[:, 0] * a1[:, 0],
+                         h01[:, 0] + h10[:, 0] * a0[:, 0], h11[:, 0] * a1[:, 0]])
+    return q, qdot, idx, w
+
+
+def exposure_flange_poses(robot: Robot, stamps: np.ndarray, positions: np.ndarray, t: np.ndarray,
+                          params: tuple[int, ...] = (), c: np.ndarray | None = None):
+    """Flange poses at robot times ``t`` (M,) and their derivatives.
+
+    Parameters
+    ----------
+    robot : Robot
+        The Setup's kinematics.
+    stamps, positions : ndarray, shapes (K,), (K, 6)
+        The joint states (sorted).
+    t : ndarray, shape (M,)
+        Exposure times on the robot clock (stamp + dt), s.
+    params, c
+        DH corrections ``c`` (m,) at indices ``params`` of ``factors.kinematics.DH_PARAMS``.
+
+    Returns
+    -------
+    T_base_flange : ndarray, shape (M, 4, 4)
+    V : ndarray, shape (M, 6)
+        Body velocity ``[w, v]`` (flange frame): ``T(t + e) ~= T(t) Exp(V e)``.
+    J_c : ndarray, shape (M, 6, m)
+        Body Jacobian w.r.t. ``c``.
+    J_q : ndarray, shape (M, 6, 6)
+        Body Jacobian w.r.t. the joint angles (for joint-noise propagation).
+    w2 : ndarray, shape (M,)
+        Sum of squared sample weights: the interpolated angles' noise variance over one sample's.
+    """
+    q, qdot, _, w = interpolate_joints(stamps, positions, t)
+    delta = None
+    if c is not None and len(params):
+        delta = np.zeros(24)
+        delta[list(params)] = c
+    T, J = robot.dh_jacobian_batch(q, delta)
+    J_q = J[:, :, 0::4]  # theta_offset columns are the joint columns
+    return T, np.einsum("mij,mj->mi", J_q, qdot), J[:, :, list(params)], J_q, np.sum(w * w, axis=1)

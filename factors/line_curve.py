@@ -1,0 +1,155 @@
+"""The followed line as a planar curve: a fixed reference plus a spline of normal offsets.
+
+A line pixel constrains only where the line is across itself (the aperture
+problem: the sender does not match pixels to physical points). So the physical
+line is modelled as
+
+    r(s) + n(s) w(s),   s arc length along a fixed reference polyline r,
+
+``n`` the reference's in-plane normal and ``w`` a uniform cubic B-spline of
+offsets whose coefficients are the graph's line variables. A reconstructed
+point ``p`` constrains ``w`` at its foot point ``s(p)`` on the reference: the
+residual is ``(p - r(s)) . n(s) - w(s)``, the signed distance to the curve,
+whatever ``p``'s position along it. Each image touches only the few
+coefficients under its points (a chain, friendly to iSAM2), not thousands of
+point landmarks.
+
+Coordinates are 2-D in the line plane: ``p2 = E^T (p - origin)``, ``E`` (3, 2)
+an orthonormal basis of the plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import splev, splprep
+from scipy.spatial import cKDTree
+
+from factors.errors import EyesyncError
+
+
+@dataclass(frozen=True)
+class PlaneFrame:
+    """A plane ``normal . p = offset`` with origin ``normal * offset`` and in-plane basis ``E`` (3, 2)."""
+
+    normal: np.ndarray
+    offset: float
+    E: np.ndarray
+
+    @classmethod
+    def from_plane(cls, normal: np.ndarray, offset: float) -> "PlaneFrame":
+        n = np.asarray(normal, dtype=float)
+        n = n / np.linalg.norm(n)
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = a - n * (a @ n)
+        e1 /= np.linalg.norm(e1)
+        return cls(n, float(offset), np.column_stack([e1, np.cross(n, e1)]))
+
+    def to_2d(self, p: np.ndarray) -> np.ndarray:
+        """In-plane coordinates (N, 2) of points (N, 3) (the normal component is dropped)."""
+        return (p - self.normal * self.offset) @ self.E
+
+
+@dataclass(frozen=True)
+class ReferenceCurve:
+    """A dense reference polyline in the plane: vertices ``xy`` (M, 2) at arc lengths ``s`` (M,)."""
+
+    xy: np.ndarray
+    s: np.ndarray
+    tangent: np.ndarray  # (M, 2) unit
+    normal: np.ndarray  # (M, 2) unit, tangent rotated +90 deg
+    knot_spacing: float
+    n_coefficients: int
+    _tree: cKDTree
+
+    @classmethod
+    def from_polyline(cls, xy: np.ndarray, knot_spacing: float = 0.02, step: float = 5e-4) -> "ReferenceCurve":
+        """Resample a polyline (K, 2) every ``step`` m and set up a spline of ``knot_spacing`` m."""
+        xy = np.asarray(xy, dtype=float)
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        xy = xy[keep]
+        s_in = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        if len(xy) < 2 or s_in[-1] < 4 * step:
+            raise EyesyncError("the line reference is too short to fit a curve")
+        s = np.arange(0.0, s_in[-1], step)
+        dense = np.column_stack([np.interp(s, s_in, xy[:, 0]), np.interp(s, s_in, xy[:, 1])])
+        t = np.gradient(dense, axis=0)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        n = np.column_stack([-t[:, 1], t[:, 0]])
+        # Cubic B-spline over [0, L]: coefficients at knots -1 .. L/spacing + 1.
+        n_coef = int(np.ceil(s[-1] / knot_spacing)) + 3
+        return cls(dense, s, t, n, knot_spacing, n_coef, cKDTree(dense))
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def foot(self, p2: np.ndarray):
+        """Foot points of in-plane points ``p2`` (N, 2) on the reference.
+
+        Returns ``s`` (N,), ``r(s)`` (N, 2), ``t(s)`` (N, 2), ``n(s)`` (N, 2); ``s`` is
+        refined from the nearest vertex by one projection onto its tangent.
+        """
+        _, i = self._tree.query(p2)
+        ds = np.einsum("ij,ij->i", p2 - self.xy[i], self.tangent[i])
+        s = np.clip(self.s[i] + ds, 0.0, self.s[-1])
+        return s, self.xy[i] + self.tangent[i] * (s - self.s[i])[:, None], self.tangent[i], self.normal[i]
+
+    def basis(self, s: np.ndarray):
+        """Uniform cubic B-spline: coefficient indices (N, 4), weights (N, 4), d weights / ds (N, 4)."""
+        u = s / self.knot_spacing
+        k = np.clip(np.floor(u).astype(int), 0, self.n_coefficients - 4)
+        x = u - k
+        x2, x3 = x * x, x * x * x
+        B = np.column_stack([(1 - x) ** 3, 3 * x3 - 6 * x2 + 4, -3 * x3 + 3 * x2 + 3 * x + 1, x3]) / 6.0
+        dB = np.column_stack([-3 * (1 - x) ** 2, 9 * x2 - 12 * x, -9 * x2 + 6 * x + 3, 3 * x2]) / 6.0
+        return k[:, None] + np.arange(4), B, dB / self.knot_spacing
+
+
+def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int = 1,
+                             smoothing: float = 1e-3) -> np.ndarray:
+    """A polyline (K, 2) through a cloud of points on one open, smooth curve.
+
+    Points are averaged on a grid of ``cell`` m, the cells chained by nearest
+    neighbour from the end farthest along the main axis, and a smoothing spline (``smoothing`` m rms) fitted through the chain. Cells wider than the cloud (a few mm before calibration)
+    keep the chain from zig-zagging across it.
+    """
+    if len(p2) < 3:
+        raise EyesyncError("too few line points to build a reference curve")
+    keys = np.floor(p2 / cell).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    centers = np.zeros((counts.size, 2))
+    np.add.at(centers, inv, p2)
+    centers /= counts[:, None]
+    centers = centers[counts >= min_count]
+    mean = centers.mean(axis=0)
+    axis = np.linalg.svd(centers - mean, full_matrices=False)[2][0]
+    start = int(np.argmin((centers - mean) @ axis))
+    tree = cKDTree(centers)
+    visited = np.zeros(len(centers), dtype=bool)
+    chain = [start]
+    visited[start] = True
+    while True:
+        cur = centers[chain[-1]]
+        k = min(len(centers), 16)
+        dist, idx = tree.query(cur, k=k)
+        nxt = [j for d, j in zip(np.atleast_1d(dist), np.atleast_1d(idx)) if not visited[j] and d < 10 * cell]
+        if not nxt:
+            break
+        visited[nxt[0]] = True
+        chain.append(nxt[0])
+    poly = centers[chain]
+    if len(poly) < 4:
+        raise EyesyncError("line points do not form a curve")
+    # A smoothing spline through the chain: a moving average left 1-cm kinks that the
+    # 2-cm offset spline cannot follow (0.1 mm residuals); this is smooth at every scale.
+    u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+    keep = np.concatenate([[True], np.diff(u) > 1e-9])
+    poly, u = poly[keep], u[keep]
+    tck, _ = splprep([poly[:, 0], poly[:, 1]], u=u, s=len(poly) * smoothing**2, k=3)
+    uu = np.linspace(u[0], u[-1], max(int(u[-1] / 0.002), 10))
+    x, y = splev(uu, tck)
+    return np.column_stack([x, y])

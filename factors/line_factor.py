@@ -1,0 +1,179 @@
+"""Line images against the line curve, vectorized over images: one residual row per point.
+
+Per point j of image i (contract, "What the estimated numbers mean"):
+
+    T_base_camera = T_base_flange(stamp_i + dt) X Rz(da)
+    d_b = R_bc ray_j                      (undistorted ray, camera -> base)
+    lam = (offset - n . c) / (n . d_b)    (meets the nominal plane at p_nom = c + lam d_b)
+    p   = c + (1 + dz) lam d_b            (the physical point)
+    e_j = k_j [ (p2 - r(s)) . n(s) - w(s) ],  p2 = in-plane coordinates of p, s its foot point
+
+``k_j`` (px/m) turns metres across the curve into pixels along the image row,
+the direction the detector measures, so residuals are in pixels. Unknowns: X,
+dt, dz, da, the DH corrections ``c`` and the curve's spline coefficients. The
+intrinsics are held (rays are undistorted once): line images do not determine
+them, the board views do.
+
+The joint noise moves all points of an image together; ``U = d e / d q``
+(per image, N_i x 6) carries it into each image's covariance
+``Sigma_i = diag(sigma^2) + sigma_q^2 w2 U U^T`` (``service/line_system.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.exposure import exposure_flange_poses
+from factors.kinematics import Robot
+from factors.line_curve import PlaneFrame, ReferenceCurve
+from factors.robust import sqrt_weights
+
+
+@dataclass(frozen=True)
+class LineImages:
+    """The points of many line images.
+
+    rays : (P, 3) undistorted camera rays ``[x, y, 1]`` of every point
+    image : (P,) index of each point's image, sorted ascending
+    stamps : (M,) camera stamps of the images (s)
+    k_px : (P,) px per metre across the curve (fixed weights)
+    """
+
+    rays: np.ndarray
+    image: np.ndarray
+    stamps: np.ndarray
+    k_px: np.ndarray
+
+    @property
+    def n_images(self) -> int:
+        return len(self.stamps)
+
+    def chunk(self, start: int, stop: int) -> "LineImages":
+        """Images ``start .. stop - 1`` (their points are contiguous), renumbered from 0."""
+        a, b = np.searchsorted(self.image, [start, stop])
+        return LineImages(self.rays[a:b], self.image[a:b] - start, self.stamps[start:stop], self.k_px[a:b])
+
+    def subset(self, images: np.ndarray) -> "LineImages":
+        """The images at indices ``images`` (sorted), renumbered 0..len-1."""
+        images = np.asarray(images)
+        keep = np.isin(self.image, images)
+        remap = np.full(self.n_images, -1)
+        remap[images] = np.arange(len(images))
+        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """GTSAM's ``Pose3.AdjointMap`` of (..., 4, 4) matrices: (..., 6, 6) for ``[w, v]``."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = _skew(t) @ R
+    return A
+
+
+def rot_z(a: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
+    return T
+
+
+def reconstruct(R: np.ndarray, c: np.ndarray, rays: np.ndarray, plane: PlaneFrame, dz: float, jacobians: bool = False):
+    """Physical points (P, 3) in base from per-point camera rotations R (P, 3, 3) and centres c (P, 3).
+
+    With ``jacobians`` also ``d p / d xi_camera`` (P, 3, 6) (right perturbation of
+    ``T_base_camera``) and ``d p / d dz`` (P, 3).
+    """
+    n = plane.normal
+    d = np.einsum("pij,pj->pi", R, rays)  # ray directions in base
+    nd = d @ n
+    lam = (plane.offset - c @ n) / nd
+    p = c + ((1.0 + dz) * lam)[:, None] * d
+    if not jacobians:
+        return p, None, None
+    dd_dw = -R @ _skew(rays)  # d d_b / d w = -R [ray]x
+    dlam_dw = -(lam / nd)[:, None] * np.einsum("i,pij->pj", n, dd_dw)
+    dlam_dv = -(1.0 / nd)[:, None] * np.einsum("i,pij->pj", n, R)  # d c / d v = R
+    s = 1.0 + dz
+    D = np.empty((len(rays), 3, 6))
+    D[:, :, :3] = s * (d[:, :, None] * dlam_dw[:, None, :] + lam[:, None, None] * dd_dw)
+    D[:, :, 3:] = R + s * d[:, :, None] * dlam_dv[:, None, :]
+    return p, D, lam[:, None] * d
+
+
+@dataclass
+class LineEvaluation:
+    """Residuals and Jacobians of ``LineImages`` at one state (rows = points)."""
+
+    e: np.ndarray  # (P,) px
+    J_cal: np.ndarray | None = None  # (P, 9 + m): X (6), dt, dz, da, c (m)
+    coef_idx: np.ndarray | None = None  # (P, 4) spline coefficient indices
+    J_coef: np.ndarray | None = None  # (P, 4) d e / d coefs[coef_idx]
+    U: np.ndarray | None = None  # (P, 6) d e / d q (joint noise), per point
+    w2: np.ndarray | None = None  # (M,) interpolation weight factor of each image's joint noise
+    robust_w: np.ndarray | None = None  # (P,) robust weights (1 inside the threshold)
+
+
+def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], robot: Robot, params: tuple[int, ...],
+                   plane: PlaneFrame, curve: ReferenceCurve, X: np.ndarray, dt: float, dz: float, da: float,
+                   c: np.ndarray | None, coefs: np.ndarray, pixel_sigma: float = 1.0, robust: str = "none",
+                   robust_k: float = 3.0, jacobians: bool = False) -> LineEvaluation:
+    """Evaluate all line points.
+
+    Parameters
+    ----------
+    images : LineImages
+    joints : (stamps (K,), positions (K, 6))
+        Sorted joint states.
+    robot, params, c
+        The Setup's kinematics and the DH corrections ``c`` (m,) at ``params``.
+    plane, curve
+        Nominal line plane and the reference curve with its spline.
+    X : ndarray, shape (4, 4)
+        ``T_flange_camera``.
+    dt, dz, da : float
+        Time offset (s), scale error, rotation error about the optical axis (rad).
+    coefs : ndarray, shape (n_coefficients,)
+        Spline coefficients of the curve's normal offsets (m).
+    """
+    T_bf, V, J_c, J_q, w2 = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c)
+    XR = X @ rot_z(da)
+    T_cam = T_bf @ XR  # (M, 4, 4)
+    img = images.image
+    R, cc = T_cam[img, :3, :3], T_cam[img, :3, 3]
+    p, D_cam, D_dz = reconstruct(R, cc, images.rays, plane, dz, jacobians)
+    p2 = plane.to_2d(p)
+    s, r, t, nrm = curve.foot(p2)
+    idx, B, dB = curve.basis(s)
+    w = np.sum(B * coefs[idx], axis=1)
+    e = images.k_px * (np.einsum("ij,ij->i", p2 - r, nrm) - w)
+    rw = sqrt_weights(np.abs(e) / pixel_sigma, robust, robust_k) ** 2
+    if not jacobians:
+        return LineEvaluation(e, robust_w=rw)
+    k = images.k_px[:, None]
+    dw = np.sum(dB * coefs[idx], axis=1)
+    g3 = (nrm - dw[:, None] * t) @ plane.E.T  # d e_m / d p: the foot point slides along the reference
+    de_cam = np.einsum("pi,pij->pj", g3, D_cam) * k  # (P, 6)
+    # Right perturbations: T_cam = T_bf X Rz(da)  ->  xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; da: e_z.
+    de_bf = de_cam @ adjoint(np.linalg.inv(XR))
+    de_X = de_cam @ adjoint(rot_z(-da))
+    m = J_c.shape[2]
+    J_cal = np.empty((len(e), 9 + m))
+    J_cal[:, :6] = de_X
+    J_cal[:, 6] = np.einsum("pi,pi->p", de_bf, V[img])
+    J_cal[:, 7] = np.einsum("pi,pi->p", g3, D_dz) * k[:, 0]
+    J_cal[:, 8] = de_cam[:, 2]
+    if m:
+        J_cal[:, 9:] = np.einsum("pi,pij->pj", de_bf, J_c[img])
+    U = np.einsum("pi,pij->pj", de_bf, J_q[img])
+    return LineEvaluation(e, J_cal, idx, -B * k, U, w2, rw)

@@ -1,0 +1,154 @@
+"""Levenberg-Marquardt on the dense normal equations of a GTSAM graph plus vectorized blocks.
+
+Used when line images take part: their residuals are evaluated vectorized
+(``service/line_system.py``) and enter as ``H``/``eta`` blocks beside the GTSAM
+graph's own linearization (``GaussianFactorGraph.hessian``). The unknowns are
+few (calibration, board, flange poses, a curve of ~100 coefficients), so the
+dense system is small whatever the log's length. Columns are scaled to unit
+diagonal before the Cholesky factorization, which keeps near-exact flange poses
+beside weak priors well conditioned; the covariance is the inverse of the
+undamped ``H`` at the solution.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import gtsam
+import numpy as np
+import scipy.linalg
+
+from service.solver import SolveInfo, key_dims
+
+log = logging.getLogger(__name__)
+
+
+class Block(Protocol):
+    """Residuals evaluated outside GTSAM: ``0.5 chi2`` adds to the graph's error."""
+
+    def normal(self, values: gtsam.Values, jacobians: bool) -> tuple[float, list[tuple[int, int, np.ndarray]], list[tuple[int, np.ndarray]]]:
+        """``chi2``, ``H`` blocks as ``(key_row, key_col, matrix)`` and ``eta`` blocks as ``(key, vector)``."""
+
+
+class Layout:
+    """Where each variable sits in the dense vector."""
+
+    def __init__(self, values: gtsam.Values):
+        self.dims = key_dims(values)
+        self.keys = sorted(self.dims)
+        self.ordering = gtsam.Ordering()
+        self.slices: dict[int, slice] = {}
+        col = 0
+        for k in self.keys:
+            self.ordering.push_back(k)
+            self.slices[k] = slice(col, col + self.dims[k])
+            col += self.dims[k]
+        self.n = col
+
+    def to_vector_values(self, x: np.ndarray) -> gtsam.VectorValues:
+        vv = gtsam.VectorValues()
+        for k in self.keys:
+            vv.insert(k, x[self.slices[k]])
+        return vv
+
+
+class DenseCovariance:
+    """``marginalCovariance(key)`` from a dense covariance (the ``gtsam.Marginals`` interface)."""
+
+    def __init__(self, cov: np.ndarray, layout: Layout):
+        self.cov, self.layout = cov, layout
+
+    def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam's name)
+        s = self.layout.slices[key]
+        return self.cov[s, s].copy()
+
+
+def _assemble(graph, blocks, values, layout: Layout, jacobians: bool):
+    err = graph.error(values)
+    H = eta = None
+    if jacobians:
+        H, eta = graph.linearize(values).hessian(layout.ordering)
+        H, eta = np.array(H), np.array(eta).ravel()
+    for b in blocks:
+        chi2, Hb, eb = b.normal(values, jacobians)
+        err += 0.5 * chi2
+        if jacobians:
+            for kr, kc, M in Hb:
+                H[layout.slices[kr], layout.slices[kc]] += M
+                if kr != kc:
+                    H[layout.slices[kc], layout.slices[kr]] += M.T
+            for k, v in eb:
+                eta[layout.slices[k]] += v
+    return err, H, eta
+
+
+def _solve_scaled(H: np.ndarray, rhs: np.ndarray, lam: float) -> np.ndarray | None:
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    Hs = H / np.outer(d, d)
+    Hs[np.diag_indices_from(Hs)] += lam
+    try:
+        cf = scipy.linalg.cho_factor(Hs, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    return scipy.linalg.cho_solve(cf, rhs / d, check_finite=False) / d
+
+
+def covariance(H: np.ndarray) -> np.ndarray:
+    """``H^-1`` by Jacobi-scaled Cholesky (eigen-decomposition if that fails)."""
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    Hs = H / np.outer(d, d)
+    try:
+        cf = scipy.linalg.cho_factor(Hs, lower=True, check_finite=False)
+        inv = scipy.linalg.cho_solve(cf, np.eye(len(H)), check_finite=False)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(Hs)
+        inv = (V / np.maximum(w, 1e-12 * w.max())) @ V.T
+    return inv / np.outer(d, d)
+
+
+@dataclass
+class DenseResult:
+    values: gtsam.Values
+    info: SolveInfo
+    marginals: DenseCovariance
+
+
+def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, blocks: list,
+                              max_iterations: int = 50, rel_tol: float = 1e-9, lam0: float = 1e-4,
+                              progress=None) -> DenseResult:
+    """Minimize graph error + 0.5 sum of blocks' chi2; returns values, what it took, and the covariance."""
+    t0 = time.perf_counter()
+    layout = Layout(values)
+    err, H, eta = _assemble(graph, blocks, values, layout, True)
+    err0, lam, it, converged = err, lam0, 0, False
+    while it < max_iterations:
+        it += 1
+        while True:
+            dx = _solve_scaled(H, eta, lam)
+            if dx is not None:
+                cand = values.retract(layout.to_vector_values(dx))
+                new_err = _assemble(graph, blocks, cand, layout, False)[0]
+                if np.isfinite(new_err) and new_err <= err:
+                    break
+            lam *= 10.0
+            if lam > 1e8:
+                break
+        if lam > 1e8:
+            converged = True
+            break
+        decrease = err - new_err
+        values, err = cand, new_err
+        lam = max(lam / 10.0, 1e-10)
+        if progress is not None:
+            progress(it, err)
+        if decrease <= rel_tol * max(err, 1e-300):
+            converged = True
+            break
+        err, H, eta = _assemble(graph, blocks, values, layout, True)
+    _, H, _ = _assemble(graph, blocks, values, layout, True)
+    info = SolveInfo(it, err0, err, time.perf_counter() - t0, converged)
+    log.debug("dense LM: %s", info)
+    return DenseResult(values, info, DenseCovariance(covariance(H), layout))

@@ -1,0 +1,157 @@
+"""From accepted line detections to the line block of the graph.
+
+Variables added: ``s0`` dt (s), ``s1`` dz, ``s2`` da (rad), each a Vector1, and
+``w0`` the spline coefficients of the line's normal offsets (m) from its
+reference curve. The reference is built once from a first reconstruction of
+all line points with dt = dz = da = 0 (``factors.line_curve``); it only needs to
+be within millimetres of the line, ``w`` takes up the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factors.camera import undistort
+from factors.errors import EyesyncError
+from factors.exposure import exposure_flange_poses
+from factors.line_curve import PlaneFrame, ReferenceCurve, order_points_along_curve
+from factors.line_factor import LineImages, reconstruct
+from service.graph import OFFSETS_KEY, X_KEY, ProblemSpec
+from service.line_system import LineState, LineSystem
+from service.messages import LineDetection
+
+log = logging.getLogger(__name__)
+
+DT_KEY = gtsam.symbol("s", 0)
+DZ_KEY = gtsam.symbol("s", 1)
+DA_KEY = gtsam.symbol("s", 2)
+COEF_KEY = gtsam.symbol("w", 0)
+
+
+@dataclass
+class LineConfig:
+    dt_prior_sigma: float = 0.05  # s; also the largest |dt| the joint window must cover
+    dz_prior_sigma: float = 0.5
+    da_prior_sigma: float = 0.1  # rad
+    knot_spacing: float = 0.02  # m between spline knots of the curve
+    offset_prior_sigma: float = 0.01  # m, weak prior on each curve offset
+    smoothness_sigma: float = 1e-3  # m, on each second difference of the offsets
+
+
+@dataclass
+class LineBlock:
+    """The line images as a ``dense_solver.Block`` over X, dt, dz, da, [c], and the curve."""
+
+    system: LineSystem
+    has_c: bool
+
+    @property
+    def cal_keys(self) -> list[tuple[int, slice]]:
+        keys = [(X_KEY, slice(0, 6)), (DT_KEY, slice(6, 7)), (DZ_KEY, slice(7, 8)), (DA_KEY, slice(8, 9))]
+        if self.has_c:
+            keys.append((OFFSETS_KEY, slice(9, None)))
+        return keys
+
+    def state(self, values: gtsam.Values) -> LineState:
+        return LineState(values.atPose3(X_KEY).matrix(), float(values.atVector(DT_KEY)[0]),
+                         float(values.atVector(DZ_KEY)[0]), float(values.atVector(DA_KEY)[0]),
+                         values.atVector(OFFSETS_KEY) if self.has_c else None, values.atVector(COEF_KEY))
+
+    def normal(self, values: gtsam.Values, jacobians: bool):
+        ln = self.system.evaluate(self.state(values), jacobians)
+        if not jacobians:
+            return ln.chi2, [], []
+        H, eta = [], []
+        cal = self.cal_keys
+        for i, (ki, si) in enumerate(cal):
+            eta.append((ki, ln.eta_cal[si]))
+            H.append((ki, COEF_KEY, ln.H_cal_w[si]))
+            for kj, sj in cal[i:]:
+                H.append((ki, kj, ln.H_cal[si, sj]))
+        H.append((COEF_KEY, COEF_KEY, ln.H_w))
+        eta.append((COEF_KEY, ln.eta_w))
+        return ln.chi2, H, eta
+
+
+@dataclass
+class LineData:
+    block: LineBlock
+    priors: gtsam.NonlinearFactorGraph
+    initial: dict  # key -> initial value
+    prior_sigmas: dict  # key -> (dim,) prior sigma, for the observability check
+    used: int
+    skipped: int
+
+
+def _second_difference(n: int) -> np.ndarray:
+    D = np.zeros((max(n - 2, 0), n))
+    for i in range(n - 2):
+        D[i, i:i + 3] = [1.0, -2.0, 1.0]
+    return D
+
+
+def _linear_prior(key: int, A: np.ndarray, sigma: float) -> gtsam.CustomFactor:
+    """``A x ~ N(0, sigma^2 I)`` on one vector variable."""
+
+    def error(this, values, H):
+        if H is not None:
+            H[0] = np.asfortranarray(A)
+        return A @ values.atVector(key)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(A.shape[0], sigma), gtsam.KeyVector([key]), error)
+
+
+def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list[LineDetection],
+                    joints: tuple[np.ndarray, np.ndarray], theta: np.ndarray, X: np.ndarray, c: np.ndarray | None,
+                    plane_normal: np.ndarray, plane_offset: float, config: LineConfig, robust: str, robust_k: float,
+                    dt0: float = 0.0) -> LineData:
+    """Rays, reference curve, priors and the vectorized block of the line detections."""
+    stamps_j = joints[0]
+    W = 2.0 * config.dt_prior_sigma
+    dets = [d for d in sorted(detections, key=lambda d: d.stamp)
+            if d.stamp - W >= stamps_j[0] and d.stamp + W <= stamps_j[-1]]
+    skipped = len(detections) - len(dets)
+    if len(dets) < 3:
+        raise EyesyncError(f"only {len(dets)} line detections lie inside the joint states (+-{W * 1e3:.0f} ms)")
+    counts = np.array([len(d.points) for d in dets])
+    pix = np.concatenate([d.points for d in dets])
+    xy = undistort(theta, spec.camera.skew, pix)
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    image = np.repeat(np.arange(len(dets)), counts)
+    stamps = np.array([d.stamp for d in dets])
+    plane = PlaneFrame.from_plane(plane_normal, plane_offset)
+
+    # First reconstruction (dt0, dz = da = 0) to place the reference curve and the pixel weights.
+    T_bf = exposure_flange_poses(spec.robot, stamps_j, joints[1], stamps + dt0, params, c)[0]
+    T_cam = T_bf @ X
+    R, cc = T_cam[image, :3, :3], T_cam[image, :3, 3]
+    p = reconstruct(R, cc, rays, plane, 0.0)[0]
+    p2 = plane.to_2d(p)
+    curve = ReferenceCurve.from_polyline(order_points_along_curve(p2), config.knot_spacing)
+    _, _, _, nrm = curve.foot(p2)
+    depth = np.einsum("pi,pi->p", p - cc, R[:, :, 2])
+    row_dir = plane.to_2d(cc + R[:, :, 0]) - plane.to_2d(cc)  # +u direction, in the plane
+    row_dir /= np.maximum(np.linalg.norm(row_dir, axis=1, keepdims=True), 1e-12)
+    cos = np.abs(np.einsum("pi,pi->p", row_dir, nrm))
+    k_px = theta[0] / depth / np.maximum(cos, 0.2)
+    images = LineImages(rays, image, stamps, k_px)
+    system = LineSystem(images, joints, spec.robot, params, plane, curve, spec.pixel_sigma, spec.joint_sigma,
+                        robust, robust_k)
+
+    K = curve.n_coefficients
+    priors = gtsam.NonlinearFactorGraph()
+    sig = {DT_KEY: config.dt_prior_sigma, DZ_KEY: config.dz_prior_sigma, DA_KEY: config.da_prior_sigma}
+    initial = {DT_KEY: np.array([dt0]), DZ_KEY: np.zeros(1), DA_KEY: np.zeros(1), COEF_KEY: np.zeros(K)}
+    for key, s in sig.items():
+        priors.add(gtsam.PriorFactorVector(key, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, s)))
+    priors.add(gtsam.PriorFactorVector(COEF_KEY, np.zeros(K), gtsam.noiseModel.Isotropic.Sigma(K, config.offset_prior_sigma)))
+    if K > 2:
+        priors.add(_linear_prior(COEF_KEY, _second_difference(K), config.smoothness_sigma))
+    log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pix),
+             curve.length, K)
+    return LineData(LineBlock(system, c is not None), priors, initial,
+                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped)

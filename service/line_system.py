@@ -1,0 +1,133 @@
+"""The line images' contribution to the normal equations, assembled vectorized.
+
+Why not one GTSAM CustomFactor per image here: a Python factor costs ~1-2 ms
+to linearize (hundreds of small numpy calls), so a 10-minute log of 30k line
+images would take a minute per iteration. ``factors.line_factor`` evaluates all
+images at once in chunks; this module turns that into ``H`` and ``eta`` blocks
+for the variables the lines touch (X, dt, dz, da, the DH corrections and the
+curve's spline coefficients), to be added to the GTSAM graph's own
+linearization (``service/dense_solver.py``).
+
+Each image's points share its pose error from joint noise: with ``U_i = d e /
+d q`` the image's covariance is ``Sigma_i = Lambda_i^-1 + s_q^2 w2_i U_i U_i^T``
+(``Lambda`` the per-point pixel information, robust weights folded in). Its
+inverse by Woodbury, ``Lambda - Lambda U S^-1 U^T Lambda`` with the 6x6
+``S = I / (s_q^2 w2) + U^T Lambda U``, needs no per-image 30x30 matrix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factors.kinematics import Robot
+from factors.line_curve import PlaneFrame, ReferenceCurve
+from factors.line_factor import LineImages, line_residuals
+
+
+@dataclass
+class LineState:
+    """The values the line residuals depend on."""
+
+    X: np.ndarray  # (4, 4) T_flange_camera
+    dt: float
+    dz: float
+    da: float
+    c: np.ndarray | None  # (m,) DH corrections or None
+    coefs: np.ndarray  # (K,) spline coefficients
+
+
+@dataclass
+class LineNormal:
+    """``chi2`` and the normal-equation blocks: ``cal`` = [X (6), dt, dz, da, c (m)], ``w`` = coefficients."""
+
+    chi2: float
+    H_cal: np.ndarray | None = None
+    H_cal_w: np.ndarray | None = None
+    H_w: np.ndarray | None = None
+    eta_cal: np.ndarray | None = None
+    eta_w: np.ndarray | None = None
+
+
+@dataclass
+class LineSystem:
+    images: LineImages
+    joints: tuple[np.ndarray, np.ndarray]
+    robot: Robot
+    params: tuple[int, ...]
+    plane: PlaneFrame
+    curve: ReferenceCurve
+    pixel_sigma: float
+    joint_sigma: float
+    robust: str = "huber"
+    robust_k: float = 3.0
+    chunk_images: int = 2000
+
+    def evaluate(self, st: LineState, jacobians: bool = True) -> LineNormal:
+        """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``."""
+        K = self.curve.n_coefficients
+        n_cal = 9 + (len(st.c) if st.c is not None else 0)
+        out = LineNormal(0.0)
+        if jacobians:
+            out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
+                             np.zeros(K))
+        for a in range(0, self.images.n_images, self.chunk_images):
+            imgs = self.images.chunk(a, min(a + self.chunk_images, self.images.n_images))
+            ev = line_residuals(imgs, self.joints, self.robot, self.params, self.plane, self.curve, st.X, st.dt,
+                                st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
+                                jacobians=True)
+            self._accumulate(imgs, ev, out, jacobians, K)
+        return out
+
+    def _accumulate(self, imgs: LineImages, ev, out: LineNormal, jacobians: bool, K: int) -> None:
+        lam = ev.robust_w / self.pixel_sigma**2  # (P,) per-point information
+        e = ev.e
+        starts = np.searchsorted(imgs.image, np.arange(imgs.n_images))
+        chi2 = float(np.sum(lam * e * e))
+        corr = self.joint_sigma > 0
+        if corr:
+            lU = lam[:, None] * ev.U  # (P, 6)
+            S = np.add.reduceat(np.einsum("pi,pj->pij", lU, ev.U), starts, axis=0)
+            S += np.eye(6)[None] / (self.joint_sigma**2 * ev.w2[:, None, None])
+            Ue = np.add.reduceat(lU * e[:, None], starts, axis=0)  # (M, 6)
+            Sinv = np.linalg.inv(S)
+            SUe = np.einsum("mij,mj->mi", Sinv, Ue)
+            chi2 -= float(np.sum(Ue * SUe))
+        out.chi2 += chi2
+        if not jacobians:
+            return
+        J, idx, Jw = ev.J_cal, ev.coef_idx, ev.J_coef
+        lJ = lam[:, None] * J
+        out.H_cal += lJ.T @ J
+        out.eta_cal -= lJ.T @ e
+        lJw = lam[:, None] * Jw  # (P, 4)
+        for a in range(4):
+            np.add.at(out.H_cal_w.T, idx[:, a], lJ * Jw[:, a:a + 1])
+            np.add.at(out.eta_w, idx[:, a], -lJw[:, a] * e)
+            for b in range(4):
+                np.add.at(out.H_w, (idx[:, a], idx[:, b]), lJw[:, a] * Jw[:, b])
+        if not corr:
+            return
+        # Woodbury correction per image: H -= A S^-1 A^T, eta += A S^-1 U^T Lambda e, A = J^T Lambda U.
+        A_cal = np.add.reduceat(np.einsum("pi,pj->pij", J, lU), starts, axis=0)  # (M, n_cal, 6)
+        AS = np.einsum("mij,mjk->mik", A_cal, Sinv)
+        out.H_cal -= np.einsum("mik,mjk->ij", AS, A_cal)
+        out.eta_cal += np.einsum("mik,mk->i", A_cal, SUe)
+        # Coefficient part in local slots: slot = idx - first index of the image.
+        i0 = np.minimum.reduceat(idx.min(axis=1), starts)
+        slot = idx - i0[imgs.image][:, None]
+        L = int(slot.max()) + 1
+        A_w = np.zeros((imgs.n_images, L, 6))
+        for a in range(4):
+            np.add.at(A_w, (imgs.image, slot[:, a]), Jw[:, a:a + 1] * lU)
+        AwS = np.einsum("mli,mij->mlj", A_w, Sinv)
+        cross = np.einsum("mci,mli->mcl", AS, A_w)  # (M, n_cal, L)
+        ww = np.einsum("mli,mki->mlk", AwS, A_w)  # (M, L, L)
+        cols = i0[:, None] + np.arange(L)[None, :]  # (M, L) global coefficient index of each slot
+        valid = cols < K
+        colc = np.minimum(cols, K - 1)
+        np.add.at(out.H_cal_w.T, colc.ravel(), -(cross * valid[:, None, :]).transpose(0, 2, 1).reshape(-1, cross.shape[1]))
+        np.add.at(out.eta_w, colc.ravel(), (np.einsum("mli,mi->ml", A_w, SUe) * valid).ravel())
+        vv = valid[:, :, None] & valid[:, None, :]
+        np.add.at(out.H_w, (np.repeat(colc, L, axis=1).ravel(), np.tile(colc, (1, L)).ravel()), -(ww * vv).ravel())

@@ -1,0 +1,57 @@
+"""Interpolation of the flange pose at exposure: accuracy and derivatives."""
+
+import gtsam
+import numpy as np
+
+from factors.exposure import exposure_flange_poses, interpolate_joints
+from factors.kinematics import KR6_R900_NOMINAL
+
+
+def _trajectory(t):
+    """A smooth joint path (M, 6) with accelerations like a fast line-following arm."""
+    t = np.asarray(t)[:, None]
+    q0 = np.array([0.3, 1.2, -1.5, 0.2, -1.1, 2.0])
+    return q0 + 0.4 * np.sin(2.0 * t + np.arange(6)) + 0.1 * t
+
+
+def test_cubic_interpolation_error_far_below_sync_goal():
+    stamps = np.arange(0.0, 2.0, 0.004)  # 250 Hz
+    t = np.linspace(0.1, 1.9, 500)
+    q, qdot, idx, w = interpolate_joints(stamps, _trajectory(stamps), t)
+    err = np.abs(q - _trajectory(t)).max()
+    # Pose error at 1 m lever over speed ~0.9 m/s -> equivalent time error.
+    speed = 0.4 * 2.0
+    assert err / speed < 2e-6  # < 2 us, against the 20 us goal of the synchronization issue
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose((w[:, :, None] * _trajectory(stamps)[idx]).sum(axis=1), q, atol=1e-12)
+
+
+def test_interpolation_rate_is_derivative():
+    stamps = np.arange(0.0, 1.0, 0.004)
+    pos = _trajectory(stamps)
+    t = np.array([0.2013, 0.5007, 0.7771])
+    eps = 1e-7
+    q_plus = interpolate_joints(stamps, pos, t + eps)[0]
+    q_minus = interpolate_joints(stamps, pos, t - eps)[0]
+    np.testing.assert_allclose(interpolate_joints(stamps, pos, t)[1], (q_plus - q_minus) / (2 * eps), rtol=1e-6)
+
+
+def test_body_velocity_and_dh_jacobian():
+    stamps = np.arange(0.0, 1.0, 0.004)
+    pos = _trajectory(stamps)
+    t = np.array([0.3011, 0.6502])
+    params = (2, 3, 4, 9, 13)
+    c = np.array([1e-4, -2e-4, 3e-4, 1e-4, -1e-4])
+    T, V, J_c, _, _ = exposure_flange_poses(KR6_R900_NOMINAL, stamps, pos, t, params, c)
+    eps = 1e-6
+    Tp = exposure_flange_poses(KR6_R900_NOMINAL, stamps, pos, t + eps, params, c)[0]
+    for m in range(len(t)):
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.solve(T[m], Tp[m]))) / eps
+        np.testing.assert_allclose(xi, V[m], rtol=1e-4, atol=1e-6)
+    for j in range(len(params)):
+        dc = np.zeros(len(params))
+        dc[j] = eps
+        Tj = exposure_flange_poses(KR6_R900_NOMINAL, stamps, pos, t, params, c + dc)[0]
+        for m in range(len(t)):
+            xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.solve(T[m], Tj[m]))) / eps
+            np.testing.assert_allclose(xi, J_c[m, :, j], rtol=1e-4, atol=1e-6)

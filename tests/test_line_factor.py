@@ -1,0 +1,126 @@
+"""Line residuals: numerical Jacobians, joint-noise direction, and the Woodbury normal equations."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.kinematics import KR6_R900_NOMINAL
+from factors.line_curve import PlaneFrame, ReferenceCurve
+from factors.line_factor import LineImages, line_residuals
+from service.line_system import LineState, LineSystem
+
+PARAMS = (2, 3) + tuple(range(4, 20))
+
+
+@pytest.fixture
+def scene():
+    rng = np.random.default_rng(0)
+    stamps = np.arange(0.0, 0.2, 0.004)
+    q0 = np.array([0.3, 1.2, -1.5, 0.2, -1.1, 2.0])
+    positions = q0 + np.outer(stamps, [0.1, -0.2, 0.15, 0.3, -0.1, 0.2]) + 0.01 * np.sin(stamps[:, None] * 20)
+    X = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.02, 0.03, 3.1), np.array([0.045, -0.012, -0.088])).matrix()
+    T = KR6_R900_NOMINAL.fk(q0) @ X
+    n = T[:3, 2]
+    plane = PlaneFrame.from_plane(n, n @ (T[:3, 3] + 0.3 * n))
+    n_img, per = 4, 12
+    rays = np.column_stack([rng.uniform(-0.05, 0.05, n_img * per), np.tile(np.linspace(-0.15, 0.15, per), n_img),
+                            np.ones(n_img * per)])
+    p = T[:3, 3] + 0.3 * (rays @ T[:3, :3].T)
+    p2 = plane.to_2d(p)
+    lo, hi = p2.min(axis=0) - 0.1, p2.max(axis=0) + 0.1
+    poly = np.column_stack([np.linspace(lo[0], hi[0], 60), np.linspace(lo[1], hi[1], 60)])
+    poly[:, 1] += 0.02 * np.sin(poly[:, 0] * 10)
+    curve = ReferenceCurve.from_polyline(poly)
+    images = LineImages(rays, np.repeat(np.arange(n_img), per), np.array([0.05, 0.08, 0.11, 0.14]),
+                        rng.uniform(5e3, 1.2e4, n_img * per))
+    coefs = 1e-3 * np.sin(np.arange(curve.n_coefficients))
+    state = LineState(X, 0.012, 0.04, 0.005, np.linspace(-1e-3, 1e-3, len(PARAMS)), coefs)
+    return images, (stamps, positions), plane, curve, state
+
+
+def _eval(scene, st, **kw):
+    images, joints, plane, curve, _ = scene
+    return line_residuals(images, joints, KR6_R900_NOMINAL, PARAMS, plane, curve, st.X, st.dt, st.dz, st.da, st.c,
+                          st.coefs, **kw)
+
+
+def _perturbed(st, which, j, eps):
+    X, dt, dz, da, c, w = st.X, st.dt, st.dz, st.da, st.c.copy(), st.coefs.copy()
+    if which == "X":
+        xi = np.zeros(6)
+        xi[j] = eps
+        X = X @ gtsam.Pose3.Expmap(xi).matrix()
+    elif which == "dt":
+        dt += eps
+    elif which == "dz":
+        dz += eps
+    elif which == "da":
+        da += eps
+    elif which == "c":
+        c[j] += eps
+    else:
+        w[j] += eps
+    return LineState(X, dt, dz, da, c, w)
+
+
+def test_line_residual_jacobians(scene):
+    st = scene[4]
+    ev = _eval(scene, st, jacobians=True)
+    eps = 1e-7
+    cols = [("X", j) for j in range(6)] + [("dt", 0), ("dz", 0), ("da", 0)] + [("c", j) for j in range(len(PARAMS))]
+    for col, (which, j) in enumerate(cols):
+        num = (_eval(scene, _perturbed(st, which, j, eps)).e - _eval(scene, _perturbed(st, which, j, -eps)).e) / (2 * eps)
+        np.testing.assert_allclose(ev.J_cal[:, col], num, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(num).max()) * 1e-3,
+                                   err_msg=f"{which}[{j}]")
+    K = len(st.coefs)
+    dense = np.zeros((len(ev.e), K))
+    for a in range(4):
+        np.add.at(dense, (np.arange(len(ev.e)), ev.coef_idx[:, a]), ev.J_coef[:, a])
+    for j in range(K):
+        num = (_eval(scene, _perturbed(st, "w", j, eps)).e - _eval(scene, _perturbed(st, "w", j, -eps)).e) / (2 * eps)
+        np.testing.assert_allclose(dense[:, j], num, rtol=1e-5, atol=1e-4)
+
+
+def test_joint_noise_direction(scene):
+    images, (stamps, positions), plane, curve, st = scene
+    ev = _eval(scene, st, jacobians=True)
+    eps = 1e-7
+    for j in range(6):
+        dq = np.zeros(6)
+        dq[j] = eps
+        args = (images, None, KR6_R900_NOMINAL, PARAMS, plane, curve, st.X, st.dt, st.dz, st.da, st.c, st.coefs)
+        plus = line_residuals(*args[:1], (stamps, positions + dq), *args[2:]).e
+        minus = line_residuals(*args[:1], (stamps, positions - dq), *args[2:]).e
+        np.testing.assert_allclose(ev.U[:, j], (plus - minus) / (2 * eps), rtol=1e-4, atol=1e-2)
+
+
+def test_normal_equations_equal_brute_force(scene):
+    images, joints, plane, curve, st = scene
+    sigma, sigma_q = 0.3, 2e-5
+    system = LineSystem(images, joints, KR6_R900_NOMINAL, PARAMS, plane, curve, sigma, sigma_q, robust="none",
+                        chunk_images=3)  # two chunks: the chunk boundary is exercised
+    got = system.evaluate(st)
+    ev = _eval(scene, st, jacobians=True)
+    K = curve.n_coefficients
+    J = np.zeros((len(ev.e), ev.J_cal.shape[1] + K))
+    J[:, :ev.J_cal.shape[1]] = ev.J_cal
+    for a in range(4):
+        np.add.at(J, (np.arange(len(ev.e)), ev.J_cal.shape[1] + ev.coef_idx[:, a]), ev.J_coef[:, a])
+    H = np.zeros((J.shape[1], J.shape[1]))
+    eta = np.zeros(J.shape[1])
+    chi2 = 0.0
+    for i in range(images.n_images):
+        r = images.image == i
+        Sig = sigma**2 * np.eye(r.sum()) + sigma_q**2 * ev.w2[i] * ev.U[r] @ ev.U[r].T
+        Si = np.linalg.inv(Sig)
+        H += J[r].T @ Si @ J[r]
+        eta -= J[r].T @ Si @ ev.e[r]
+        chi2 += ev.e[r] @ Si @ ev.e[r]
+    n = ev.J_cal.shape[1]
+    assert got.chi2 == pytest.approx(chi2, rel=1e-9)
+    scale = np.abs(H).max()
+    np.testing.assert_allclose(got.H_cal, H[:n, :n], atol=1e-9 * scale)
+    np.testing.assert_allclose(got.H_cal_w, H[:n, n:], atol=1e-9 * scale)
+    np.testing.assert_allclose(got.H_w, H[n:, n:], atol=1e-9 * scale)
+    np.testing.assert_allclose(got.eta_cal, eta[:n], atol=1e-9 * np.abs(eta).max())
+    np.testing.assert_allclose(got.eta_w, eta[n:], atol=1e-9 * np.abs(eta).max())
