@@ -73,7 +73,7 @@ def crb_errors(estimator, truth: dict) -> dict:
     from service.crb import expected_errors, hand_eye_crb
 
     spec = estimator.spec()
-    views, _ = estimator.board_views()
+    views = estimator.board_views()[0]
     true_robot = Robot.from_dh(truth["true_dh"])
     T_base_flange = [true_robot.fk(np.asarray(q)) for q in truth["q_true"]]
     args = (views, np.asarray(truth["T_flange_camera"]), np.asarray(truth["T_base_target"]), T_base_flange,

@@ -26,7 +26,7 @@ def hand_eye_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float
 def opencv_baselines(estimator) -> dict[str, np.ndarray]:
     """``T_flange_camera`` from each OpenCV method on the same accepted views (nominal FK, PnP)."""
     spec = estimator.spec()
-    views, _ = estimator.board_views()
+    views = estimator.board_views()[0]
     T_bf = [spec.robot.fk(v.q) for v in views]
     T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in views]
     return {m: hand_eye_opencv(T_bf, T_ct, m) for m in HAND_EYE_METHODS}

@@ -10,8 +10,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from service.line_problem import DA_KEY, DT_KEY, DZ_KEY
-from service.graph import INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, Problem, ProblemSpec, param_name
+from service.graph import DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, Problem, ProblemSpec, param_name
 
 
 def worst_sigma_ratio(cov: np.ndarray, prior_sigma: np.ndarray) -> float:

@@ -17,8 +17,8 @@ import numpy as np
 from factors.board_factor import board_residual
 from factors.errors import EyesyncError
 from service.estimate import make_estimate
-from service.graph import (INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, ProblemSpec,
-                           build_board_problem, flange_key)
+from service.graph import (DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
+                           ProblemSpec, build_board_problem, flange_key)
 from service.joint_buffer import JointBuffer
 from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               parse)
@@ -43,6 +43,7 @@ class EstimatorConfig:
     robust_k: float = 3.0  # sigmas
     max_joint_gap: float = 0.05  # s: a camera stamp farther than this from joint states is not placed
     static_rate: float = 1e-3  # rad/s: slower than this, a view counts as taken standing still
+    static_window: float = 0.05  # s either side of a board image over which that rate is fitted
     init_method: str = "PARK"  # OpenCV hand-eye method for the initial value
     undetermined_ratio: float = 0.5  # posterior sigma / prior sigma above this: the data did not determine it
     min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
@@ -116,31 +117,46 @@ class Estimator:
             robust=c.robust, robust_k=c.robust_k, init_method=c.init_method,
         )
 
-    def board_views(self) -> tuple[list[BoardView], dict]:
-        """Board detections placed on the joint stream; and counts of those that could not be."""
-        views, skipped = [], {"no_joint_states_at_stamp": 0, "taken_while_moving": 0}
+    def board_views(self) -> tuple[list[BoardView], dict, list[MovingView]]:
+        """Board detections placed on the joint stream: static views, counts of skipped ones, moving views.
+
+        A view is static when a line fitted to the joint angles within +-``static_window`` s of its
+        stamp has no slope above ``static_rate``; then dt does not matter for it.
+        """
+        views, moving, skipped = [], [], {"no_joint_states_at_stamp": 0}
+        stamps, pos = self.joints.stamps, self.joints.positions
+        half = self.config.static_window
         for det in sorted(self.targets, key=lambda d: d.stamp):
             got = self.joints.interpolate(det.stamp, self.config.max_joint_gap)
-            if got is None:
+            margin = self.config.line.dt_prior_sigma * 2
+            if got is None or det.stamp - margin < stamps[0] or det.stamp + margin > stamps[-1]:
                 skipped["no_joint_states_at_stamp"] += 1
                 continue
-            q, rate = got
-            if np.max(np.abs(rate)) > self.config.static_rate:
-                # Time offset and motion blur are not modelled for board views yet: count them.
-                skipped["taken_while_moving"] += 1
-            views.append(BoardView(q, det.corners, det.object_points, det.stamp))
-        return views, skipped
+            a, b = np.searchsorted(stamps, [det.stamp - half, det.stamp + half])
+            t, q = stamps[a:b] - det.stamp, pos[a:b]
+            slope = ((t - t.mean()) @ (q - q.mean(axis=0))) / max(float((t - t.mean()) @ (t - t.mean())), 1e-12)
+            if len(t) >= 3 and np.max(np.abs(slope)) <= self.config.static_rate:
+                views.append(BoardView(got[0], det.corners, det.object_points, det.stamp))
+            else:
+                moving.append(MovingView(got[0], det.corners, det.object_points, det.stamp))
+        return views, skipped, moving
 
     def solve(self) -> dict:
         """Batch solve of everything received so far; the contract's Estimate."""
         spec = self.spec()
-        views, skipped = self.board_views()
+        views, skipped, moving = self.board_views()
         notes = {k: v for k, v in skipped.items() if v}
-        problem = build_board_problem(spec, views)
-        values, info = levenberg_marquardt(problem.graph, problem.values) if views else (problem.values, None)
-        stats_extra: dict = {}
+        joints = (self.joints.stamps, self.joints.positions)
+        if moving:
+            spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma),
+                                       dt_prior_sigma=self.config.line.dt_prior_sigma)
+        problem = build_board_problem(spec, views, moving, joints)
+        solvable = views or moving
+        values, info = levenberg_marquardt(problem.graph, problem.values) if solvable else (problem.values, None)
+        stats_extra: dict = {"views_moving": len(moving)}
         if self.lines:
-            problem, values, cov, info, stats_extra = self._solve_with_lines(spec, views, values)
+            problem, values, cov, info, more = self._solve_with_lines(spec, views, moving, values)
+            stats_extra.update(more)
         else:
             cov = marginals(problem.graph, values)
         rms = reprojection_rms(spec, views, values)
@@ -163,19 +179,21 @@ class Estimator:
         stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
         return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
 
-    def _solve_with_lines(self, spec: ProblemSpec, views: list[BoardView], board_values: gtsam.Values):
+    def _solve_with_lines(self, spec: ProblemSpec, views: list[BoardView], moving: list[MovingView],
+                          board_values: gtsam.Values):
         """Board solution first (it fixes X and the intrinsics), then everything jointly with the lines."""
         # Joint sigma floored for the dense normal equations (information 1e12+ beside 1e2 breaks Cholesky).
         dense_spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma))
-        problem = build_board_problem(dense_spec, views)
+        joints = (self.joints.stamps, self.joints.positions)
+        dt0 = float(board_values.atVector(DT_KEY)[0]) if board_values.exists(DT_KEY) else 0.0
+        problem = build_board_problem(dense_spec, views, moving, joints, dt0)
         values = gtsam.Values(board_values)
         theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
         setup = self.setup
-        data = build_line_data(dense_spec, problem.kinematic_params, self.lines,
-                               (self.joints.stamps, self.joints.positions), theta, values.atPose3(X_KEY).matrix(), c,
-                               setup.line_plane_normal, setup.line_plane_offset, self.config.line,
-                               self.config.robust, self.config.robust_k)
+        data = build_line_data(dense_spec, problem.kinematic_params, self.lines, joints, theta,
+                               values.atPose3(X_KEY).matrix(), c, setup.line_plane_normal, setup.line_plane_offset,
+                               self.config.line, self.config.robust, self.config.robust_k, dt0, bool(moving))
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(problem.graph)
         graph.push_back(data.priors)

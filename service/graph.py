@@ -6,7 +6,8 @@ Variables (GTSAM symbols):
 - ``t0``  T_base_target (Pose3)
 - ``k0``  intrinsics theta (Vector, only when the Setup gives camera sigmas)
 - ``o0``  corrections of the separable DH parameters (Vector, m and rad; see ``KINEMATIC_MODELS``)
-- ``f<i>`` T_base_flange of view i (Pose3)
+- ``f<i>`` T_base_flange of static view i (Pose3)
+- ``s0``  dt (s), when images were taken while moving; ``s1``, ``s2``, ``w0``: see ``service/line_problem.py``
 """
 
 from __future__ import annotations
@@ -21,12 +22,17 @@ from factors.camera import Camera
 from factors.errors import EyesyncError
 from factors.initialisation import board_pose_in_base, board_pose_pnp, hand_eye_opencv
 from factors.kinematics import Robot
+from factors.moving_board_factor import moving_board_factor
 from factors.robot_pose_factor import robot_pose_factor
 
 X_KEY = gtsam.symbol("x", 0)
 TARGET_KEY = gtsam.symbol("t", 0)
 INTRINSICS_KEY = gtsam.symbol("k", 0)
 OFFSETS_KEY = gtsam.symbol("o", 0)
+DT_KEY = gtsam.symbol("s", 0)  # time offset dt (s), Vector1
+DZ_KEY = gtsam.symbol("s", 1)  # scale error dz, Vector1
+DA_KEY = gtsam.symbol("s", 2)  # rotation error da (rad), Vector1
+COEF_KEY = gtsam.symbol("w", 0)  # line curve offsets (m), Vector
 
 # DH parameters a board calibration can separate, as indices into the 24 of
 # factors.kinematics.DH_PARAMS (link i, parameter k -> 4 i + k; k: theta_offset, d, a, alpha).
@@ -59,6 +65,16 @@ class BoardView:
 
 
 @dataclass
+class MovingView:
+    """A board image taken while the robot moved: placed on the joint stream at ``stamp + dt``."""
+
+    q: np.ndarray  # (6,) rad, interpolated at the stamp (for initial values only)
+    corners: np.ndarray
+    object_points: np.ndarray
+    stamp: float
+
+
+@dataclass
 class ProblemSpec:
     """Everything the graph needs besides the views."""
 
@@ -77,6 +93,7 @@ class ProblemSpec:
     robust: str = "huber"
     robust_k: float = 3.0
     init_method: str = "PARK"
+    dt_prior_sigma: float = 0.05  # s
 
 
 @dataclass
@@ -121,19 +138,24 @@ def initial_hand_eye(spec: ProblemSpec, views: list[BoardView], T_camera_target:
     raise EyesyncError(f"cannot initialise the hand-eye from {len(views)} view(s) without a hand_eye_prior")
 
 
-def build_board_problem(spec: ProblemSpec, views: list[BoardView]) -> Problem:
-    """Graph and initial values of the board calibration (no solve)."""
-    if not views and spec.hand_eye_prior is None:
+def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[MovingView] = (),
+                        joints: tuple[np.ndarray, np.ndarray] | None = None, dt0: float = 0.0) -> Problem:
+    """Graph and initial values of the board calibration (no solve).
+
+    ``moving`` views need the sorted joint states ``joints`` (stamps (K,), positions (K, 6)).
+    """
+    all_views = list(views) + list(moving)
+    if not all_views and spec.hand_eye_prior is None:
         raise EyesyncError("no board views and no hand_eye_prior: nothing fixes the hand-eye")
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     prior_sigmas: dict[int, np.ndarray] = {}
 
-    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in views]
-    X0 = initial_hand_eye(spec, views, T_ct)
-    T_bf0 = [spec.robot.fk(v.q) for v in views]
+    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in all_views]
+    X0 = initial_hand_eye(spec, all_views, T_ct)
+    T_bf0 = [spec.robot.fk(v.q) for v in all_views]
     values.insert(X_KEY, gtsam.Pose3(X0))
-    if views:
+    if all_views:
         values.insert(TARGET_KEY, gtsam.Pose3(board_pose_in_base(T_bf0, X0, T_ct)))
 
     # Hand-eye prior: the Setup's, or a weak one so that a degenerate view set stays solvable
@@ -163,6 +185,17 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView]) -> Problem:
         graph.add(gtsam.PriorFactorVector(OFFSETS_KEY, np.zeros(len(params)), gtsam.noiseModel.Diagonal.Sigmas(sig_o)))
         prior_sigmas[OFFSETS_KEY] = sig_o
 
+    if moving:
+        values.insert(DT_KEY, np.array([dt0]))
+        graph.add(gtsam.PriorFactorVector(DT_KEY, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, spec.dt_prior_sigma)))
+        prior_sigmas[DT_KEY] = np.array([spec.dt_prior_sigma])
+        X_init, T_bt_init = values.atPose3(X_KEY), values.atPose3(TARGET_KEY)
+        c0 = np.zeros(len(params)) if key_off else None
+        for v in moving:
+            graph.add(moving_board_factor(v.corners, v.object_points, joints, v.stamp, spec.robot, params, X_KEY,
+                                          TARGET_KEY, DT_KEY, key_off, key_theta, spec.camera.theta,
+                                          spec.camera.skew, spec.pixel_sigma, spec.joint_sigma, dt0, c0, X_init,
+                                          T_bt_init, spec.robust, spec.robust_k))
     for i, (v, T0) in enumerate(zip(views, T_bf0)):
         fk = flange_key(i)
         values.insert(fk, gtsam.Pose3(T0))

@@ -20,16 +20,11 @@ from factors.errors import EyesyncError
 from factors.exposure import exposure_flange_poses
 from factors.line_curve import PlaneFrame, ReferenceCurve, order_points_along_curve
 from factors.line_factor import LineImages, reconstruct
-from service.graph import OFFSETS_KEY, X_KEY, ProblemSpec
+from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
 
 log = logging.getLogger(__name__)
-
-DT_KEY = gtsam.symbol("s", 0)
-DZ_KEY = gtsam.symbol("s", 1)
-DA_KEY = gtsam.symbol("s", 2)
-COEF_KEY = gtsam.symbol("w", 0)
 
 
 @dataclass
@@ -108,7 +103,7 @@ def _linear_prior(key: int, A: np.ndarray, sigma: float) -> gtsam.CustomFactor:
 def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list[LineDetection],
                     joints: tuple[np.ndarray, np.ndarray], theta: np.ndarray, X: np.ndarray, c: np.ndarray | None,
                     plane_normal: np.ndarray, plane_offset: float, config: LineConfig, robust: str, robust_k: float,
-                    dt0: float = 0.0) -> LineData:
+                    dt0: float = 0.0, have_dt: bool = False) -> LineData:
     """Rays, reference curve, priors and the vectorized block of the line detections."""
     stamps_j = joints[0]
     W = 2.0 * config.dt_prior_sigma
@@ -146,6 +141,8 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     priors = gtsam.NonlinearFactorGraph()
     sig = {DT_KEY: config.dt_prior_sigma, DZ_KEY: config.dz_prior_sigma, DA_KEY: config.da_prior_sigma}
     initial = {DT_KEY: np.array([dt0]), DZ_KEY: np.zeros(1), DA_KEY: np.zeros(1), COEF_KEY: np.zeros(K)}
+    if have_dt:  # moving board views brought dt (and its prior) already
+        del sig[DT_KEY], initial[DT_KEY]
     for key, s in sig.items():
         priors.add(gtsam.PriorFactorVector(key, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, s)))
     priors.add(gtsam.PriorFactorVector(COEF_KEY, np.zeros(K), gtsam.noiseModel.Isotropic.Sigma(K, config.offset_prior_sigma)))
