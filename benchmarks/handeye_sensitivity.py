@@ -347,7 +347,7 @@ def markdown_report(result: dict) -> str:
             out += ["", table(configs, robot, kind)]
     failed = [(c, e) for c in configs for e in c["errors"]]
     if failed:
-        out += ["", "## Failures (first per configuration)", ""]
+        out += ["", "## Failures (up to 5 per configuration)", ""]
         out += [f"- {c['robot']} mu_A={c['mu_A_deg']:g} delta_B={c['delta_B_px']:g} eta={c['eta']}: {e}" for c, e in failed]
     return "\n".join(out) + "\n"
 

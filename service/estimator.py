@@ -46,6 +46,9 @@ class EstimatorConfig:
     static_window: float = 0.05  # s either side of a board image over which that rate is fitted
     init_method: str = "PARK"  # OpenCV hand-eye method for the initial value
     undetermined_ratio: float = 0.5  # posterior sigma / prior sigma above this: the data did not determine it
+    # "held": line images use the robot as the board calibration corrected it (the DH corrections
+    # stay the board's); "joint": the lines re-estimate them too (docs/design.md says why not by default).
+    line_kinematics: str = "held"
     min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
     line: LineConfig = dataclasses.field(default_factory=LineConfig)
 
@@ -191,7 +194,14 @@ class Estimator:
         theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
         setup = self.setup
-        data = build_line_data(dense_spec, problem.kinematic_params, self.lines, joints, theta,
+        line_spec, line_params = dense_spec, problem.kinematic_params
+        if self.config.line_kinematics == "held" and c is not None:
+            # The lines see the robot as the board views corrected it; they do not move the corrections.
+            delta = np.zeros(24)
+            delta[list(problem.kinematic_params)] = c
+            line_spec = dataclasses.replace(dense_spec, robot=dense_spec.robot.with_dh_corrections(delta))
+            line_params, c = (), None
+        data = build_line_data(line_spec, line_params, self.lines, joints, theta,
                                values.atPose3(X_KEY).matrix(), c, setup.line_plane_normal, setup.line_plane_offset,
                                self.config.line, self.config.robust, self.config.robust_k, dt0, bool(moving))
         graph = gtsam.NonlinearFactorGraph()
