@@ -427,6 +427,9 @@ def _pair_residuals(problem: PaperProblem, dt: float, dz: float, da: float, max_
     stamps = np.array([im.stamp for im in images])
     T = problem.camera_poses(stamps, dt, da)
     points = [T[i, :3, 3] + (1.0 + dz) * sensed_offsets(problem, T[i], im.rays) for i, im in enumerate(images)]
+    # Cheap visibility test before the matching: a ball around each image's sensed points.
+    middle = np.array([0.5 * (p.min(axis=0) + p.max(axis=0)) for p in points])
+    radius = np.array([np.linalg.norm(p - m, axis=1).max() for p, m in zip(points, middle)])
     centre = {}
     found, residuals = [], []
 
@@ -436,9 +439,10 @@ def _pair_residuals(problem: PaperProblem, dt: float, dz: float, da: float, max_
             if got is None:
                 centre[l] = None
             else:
-                q = (points[l] - T[l, :3, 3]) @ T[l, :3, :3]
                 idx, w = got
-                centre[l] = (float(w @ q[idx, 0]), float(w @ q[idx, 1]))
+                p_base = w @ points[l][idx]
+                q = (p_base - T[l, :3, 3]) @ T[l, :3, :3]
+                centre[l] = (float(q[0]), float(q[1]), p_base)
         return centre[l]
 
     def sensed_from(k: int, l: int, y_target: float):
@@ -453,7 +457,10 @@ def _pair_residuals(problem: PaperProblem, dt: float, dz: float, da: float, max_
                                              if stamps[l] - stamps[k] <= max_lag_s]
     for k, l in todo:
         cp = centre_point(l)
-        x_k = None if cp is None else sensed_from(k, l, cp[1])
+        if cp is None or (pairs is None and np.linalg.norm(cp[2] - middle[k]) > radius[k]):
+            x_k = None
+        else:
+            x_k = sensed_from(k, l, cp[1])
         if pairs is None:
             if x_k is None:
                 continue

@@ -153,3 +153,40 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
     uu = np.linspace(u[0], u[-1], max(int(u[-1] / 0.002), 10))
     x, y = splev(uu, tck)
     return np.column_stack([x, y])
+
+
+def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, threshold_px: float,
+                   degree: int = 3, iterations: int = 6, scale_px: float = 2.0) -> np.ndarray:
+    """Points far from their own image's smooth line, found without any calibration.
+
+    A followed line is smooth across one image, so each image's ``u(v)`` is fitted
+    by a cubic, robustly (iteratively reweighted with Cauchy weights of scale
+    ``scale_px``), all images at once. Returns a mask (P,) of points more than
+    ``threshold_px`` from their image's fit. Images with fewer than ``degree + 3``
+    points are left alone.
+
+    Parameters
+    ----------
+    points_uv : ndarray, shape (P, 2)
+        Pixels, grouped by image.
+    image : ndarray, shape (P,)
+        Image index of each point, sorted.
+    """
+    v = points_uv[:, 1]
+    starts = np.searchsorted(image, np.arange(n_images))
+    counts = np.diff(np.append(starts, len(image)))
+    # Centre and scale v per image for a well-conditioned Vandermonde matrix.
+    v_mean = np.add.reduceat(v, starts) / np.maximum(counts, 1)
+    x = (v - v_mean[image]) / 500.0
+    A = np.stack([x**k for k in range(degree + 1)], axis=1)  # (P, d+1)
+    u = points_uv[:, 0]
+    w = np.ones(len(u))
+    eye = 1e-9 * np.eye(degree + 1)
+    for _ in range(iterations):
+        wA = w[:, None] * A
+        N = np.add.reduceat(np.einsum("pi,pj->pij", wA, A), starts, axis=0) + eye
+        b = np.add.reduceat(wA * u[:, None], starts, axis=0)
+        coef = np.linalg.solve(N, b[:, :, None])[:, :, 0]
+        r = u - np.einsum("pi,pi->p", A, coef[image])
+        w = 1.0 / (1.0 + (r / scale_px) ** 2)
+    return (np.abs(r) > threshold_px) & (counts[image] >= degree + 3)

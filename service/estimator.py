@@ -215,6 +215,7 @@ class Estimator:
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         stats = {"line_detections_used": data.used, "line_detections_skipped": data.skipped,
+                 "line_points_outliers": data.outliers,
                  "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
                  "line_reference_length_m": data.block.system.curve.length}
         return problem, res.values, res.marginals, res.info, stats

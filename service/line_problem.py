@@ -18,7 +18,7 @@ import numpy as np
 from factors.camera import undistort
 from factors.errors import EyesyncError
 from factors.exposure import exposure_flange_poses
-from factors.line_curve import PlaneFrame, ReferenceCurve, order_points_along_curve
+from factors.line_curve import PlaneFrame, ReferenceCurve, image_outliers, order_points_along_curve
 from factors.line_factor import LineImages, reconstruct
 from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
 from service.line_system import LineState, LineSystem
@@ -35,6 +35,7 @@ class LineConfig:
     knot_spacing: float = 0.02  # m between spline knots of the curve
     offset_prior_sigma: float = 0.01  # m, weak prior on each curve offset
     smoothness_sigma: float = 1e-3  # m, on each second difference of the offsets
+    outlier_px: float = 4.0  # px from its image's smooth line: a gross outlier, dropped
 
 
 @dataclass
@@ -80,6 +81,7 @@ class LineData:
     prior_sigmas: dict  # key -> (dim,) prior sigma, for the observability check
     used: int
     skipped: int
+    outliers: int  # points dropped as gross outliers of their image
 
 
 def _second_difference(n: int) -> np.ndarray:
@@ -114,9 +116,13 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
         raise EyesyncError(f"only {len(dets)} line detections lie inside the joint states (+-{W * 1e3:.0f} ms)")
     counts = np.array([len(d.points) for d in dets])
     pix = np.concatenate([d.points for d in dets])
+    image = np.repeat(np.arange(len(dets)), counts)
+    # Gross outliers (a reflection, a second edge) are dropped before anything: they would
+    # bend the reference curve. Smaller ones are left to the per-point robust kernel.
+    bad = image_outliers(pix, image, len(dets), max(config.outlier_px, 8 * spec.pixel_sigma))
+    pix, image = pix[~bad], image[~bad]
     xy = undistort(theta, spec.camera.skew, pix)
     rays = np.column_stack([xy, np.ones(len(xy))])
-    image = np.repeat(np.arange(len(dets)), counts)
     stamps = np.array([d.stamp for d in dets])
     plane = PlaneFrame.from_plane(plane_normal, plane_offset)
 
@@ -151,4 +157,4 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pix),
              curve.length, K)
     return LineData(LineBlock(system, c is not None), priors, initial,
-                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped)
+                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(bad.sum()))
