@@ -58,11 +58,16 @@ The steps
    data.
 
 Interpolation of the exposure pose: a cubic spline through the joint states
-(scipy ``CubicSpline``, not-a-knot), joint space; exact to ~1e-10 m at 250 Hz
-on the simulated paths, so that the noise-free recovery is limited by rounding
-only. (The paper's eq. (12) is linear in ``dk`` between samples; it is used for
-the increments, as there.) No robust weighting and no outlier rejection: the
-paper has none.
+(scipy ``CubicSpline``, not-a-knot), joint space. It is a 4th-order
+interpolant: on noise-free data the recovered dt is then exact to ~1e-8
+relative, where eyesync's Catmull-Rom (``factors.exposure``) left ~1e-6 on dt
+and ~1e-5 on da. (The paper's eq. (12) is linear in ``dk`` between samples; it
+is used for the increments, as there.) On noise-free data what remains is the
+simulated line's own discretisation: it is a polyline with 0.2 mm knots, and a
+point interpolated between detected rows lies up to ``kappa h^2 / 8 ~ 5e-9 m``
+off it, leaving ~1e-6 relative on dz and up to ~1e-5 on da.
+
+No robust weighting and no outlier rejection: the paper has none.
 
 Everything here is numpy/scipy on top of ``factors`` (camera model, kinematics)
 and ``service.messages`` (message validation); no eyesync estimation code is
@@ -75,6 +80,7 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads only slow them down
 
+import bisect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -319,26 +325,29 @@ def _interpolation(y: np.ndarray, y_query: float) -> tuple[np.ndarray, np.ndarra
     """Indices and weights of cubic Lagrange interpolation at ``y_query`` over 4 neighbouring points.
 
     ``y`` (M,) are the points' coordinates along the line; ``None`` when ``y_query``
-    is not inside their span, or lies in a gap (missing rows).
+    is not inside their span, or lies in a gap (missing rows) wider than
+    ``MAX_GAP_FACTOR`` mean spacings.
     """
+    m = len(y)
+    if m < MIN_POINTS or not y.min() <= y_query <= y.max():
+        return None
     order = np.argsort(y)
-    ys = y[order]
-    m = len(ys)
-    if m < MIN_POINTS or not ys[0] <= y_query <= ys[-1]:
+    ys = y[order].tolist()
+    j = min(max(bisect.bisect_right(ys, y_query) - 1, 0), m - 2)
+    if ys[j + 1] - ys[j] > MAX_GAP_FACTOR * (ys[-1] - ys[0]) / (m - 1):
         return None
-    j = int(np.clip(np.searchsorted(ys, y_query, side="right") - 1, 0, m - 2))
-    spacing = np.diff(ys)
-    if spacing[j] > MAX_GAP_FACTOR * np.median(spacing) or np.any(spacing <= 0.0):
+    a = min(max(j - 1, 0), m - 4)
+    yy = ys[a:a + 4]
+    if not yy[0] < yy[1] < yy[2] < yy[3]:
         return None
-    a = int(np.clip(j - 1, 0, m - 4))
-    idx = np.arange(a, a + 4)
-    yy = ys[idx]
-    w = np.ones(4)
+    w = []
     for i in range(4):
+        wi = 1.0
         for k in range(4):
             if k != i:
-                w[i] *= (y_query - yy[k]) / (yy[i] - yy[k])
-    return order[idx], w
+                wi *= (y_query - yy[k]) / (yy[i] - yy[k])
+        w.append(wi)
+    return order[a:a + 4], np.array(w)
 
 
 # --- step 1: the test motion, eq. (9) ------------------------------------------------------------

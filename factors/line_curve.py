@@ -62,6 +62,7 @@ class ReferenceCurve:
     knot_spacing: float
     n_coefficients: int
     _tree: cKDTree
+    seg_tangent: np.ndarray  # (M - 1, 2) unit tangent of each segment
 
     @classmethod
     def from_polyline(cls, xy: np.ndarray, knot_spacing: float = 0.02, step: float = 5e-4) -> "ReferenceCurve":
@@ -80,22 +81,36 @@ class ReferenceCurve:
         n = np.column_stack([-t[:, 1], t[:, 0]])
         # Cubic B-spline over [0, L]: coefficients at knots -1 .. L/spacing + 1.
         n_coef = int(np.ceil(s[-1] / knot_spacing)) + 3
-        return cls(dense, s, t, n, knot_spacing, n_coef, cKDTree(dense))
+        seg = np.diff(dense, axis=0)
+        seg_t = seg / np.linalg.norm(seg, axis=1, keepdims=True)
+        return cls(dense, s, t, n, knot_spacing, n_coef, cKDTree(dense), seg_t)
 
     @property
     def length(self) -> float:
         return float(self.s[-1])
 
-    def foot(self, p2: np.ndarray):
+    def foot(self, p2: np.ndarray, s_guess: np.ndarray | None = None):
         """Foot points of in-plane points ``p2`` (N, 2) on the reference.
 
         Returns ``s`` (N,), ``r(s)`` (N, 2), ``t(s)`` (N, 2), ``n(s)`` (N, 2); ``s`` is
-        refined from the nearest vertex by one projection onto its tangent.
+        refined from the nearest vertex by one projection onto its tangent. With
+        ``s_guess`` (N,), the arc lengths of a previous call, no KD-tree query is needed.
         """
-        _, i = self._tree.query(p2)
-        ds = np.einsum("ij,ij->i", p2 - self.xy[i], self.tangent[i])
+        if s_guess is None:
+            _, i = self._tree.query(p2)
+            i = np.minimum(i, len(self.s) - 2)
+            s_guess = self.s[i]
+        # Segment i holds the foot: a few tangent steps from the guess (vertices evenly spaced),
+        # so the result does not depend on where the guess came from.
+        step, n_seg = self.s[1], len(self.s) - 1
+        i = np.clip((s_guess / step).astype(int), 0, n_seg - 1)
+        for _ in range(3):
+            ds = np.einsum("ij,ij->i", p2 - self.xy[i], self.seg_tangent[i])
+            i = np.clip(((self.s[i] + ds) / step).astype(int), 0, n_seg - 1)
+        t = self.seg_tangent[i]
+        ds = np.einsum("ij,ij->i", p2 - self.xy[i], t)
         s = np.clip(self.s[i] + ds, 0.0, self.s[-1])
-        return s, self.xy[i] + self.tangent[i] * (s - self.s[i])[:, None], self.tangent[i], self.normal[i]
+        return s, self.xy[i] + t * (s - self.s[i])[:, None], t, np.column_stack([-t[:, 1], t[:, 0]])
 
     def basis(self, s: np.ndarray):
         """Uniform cubic B-spline: coefficient indices (N, 4), weights (N, 4), d weights / ds (N, 4)."""

@@ -14,8 +14,8 @@ dt, dz, da, the DH corrections ``c`` and the curve's spline coefficients. The
 intrinsics are held (rays are undistorted once): line images do not determine
 them, the board views do.
 
-The joint noise moves all points of an image together; ``U = d e / d q``
-(per image, N_i x 6) carries it into each image's covariance
+The joint noise moves all points of an image together; ``U = d e / d q =
+de_pose J_q`` (per image, N_i x 6) carries it into each image's covariance
 ``Sigma_i = diag(sigma^2) + sigma_q^2 w2 U U^T`` (``service/line_system.py``).
 """
 
@@ -88,27 +88,11 @@ def rot_z(a: float) -> np.ndarray:
     return T
 
 
-def reconstruct(R: np.ndarray, c: np.ndarray, rays: np.ndarray, plane: PlaneFrame, dz: float, jacobians: bool = False):
-    """Physical points (P, 3) in base from per-point camera rotations R (P, 3, 3) and centres c (P, 3).
-
-    With ``jacobians`` also ``d p / d xi_camera`` (P, 3, 6) (right perturbation of
-    ``T_base_camera``) and ``d p / d dz`` (P, 3).
-    """
-    n = plane.normal
+def reconstruct(R: np.ndarray, c: np.ndarray, rays: np.ndarray, plane: PlaneFrame, dz: float):
+    """Physical points (P, 3) in base of camera rays (P, 3) seen with rotations R (P, 3, 3) from centres c (P, 3)."""
     d = np.einsum("pij,pj->pi", R, rays)  # ray directions in base
-    nd = d @ n
-    lam = (plane.offset - c @ n) / nd
-    p = c + ((1.0 + dz) * lam)[:, None] * d
-    if not jacobians:
-        return p, None, None
-    dd_dw = -R @ _skew(rays)  # d d_b / d w = -R [ray]x
-    dlam_dw = -(lam / nd)[:, None] * np.einsum("i,pij->pj", n, dd_dw)
-    dlam_dv = -(1.0 / nd)[:, None] * np.einsum("i,pij->pj", n, R)  # d c / d v = R
-    s = 1.0 + dz
-    D = np.empty((len(rays), 3, 6))
-    D[:, :, :3] = s * (d[:, :, None] * dlam_dw[:, None, :] + lam[:, None, None] * dd_dw)
-    D[:, :, 3:] = R + s * d[:, :, None] * dlam_dv[:, None, :]
-    return p, D, lam[:, None] * d
+    lam = (plane.offset - c @ plane.normal) / (d @ plane.normal)
+    return c + ((1.0 + dz) * lam)[:, None] * d
 
 
 @dataclass
@@ -119,15 +103,17 @@ class LineEvaluation:
     J_cal: np.ndarray | None = None  # (P, 9 + m): X (6), dt, dz, da, c (m)
     coef_idx: np.ndarray | None = None  # (P, 4) spline coefficient indices
     J_coef: np.ndarray | None = None  # (P, 4) d e / d coefs[coef_idx]
-    U: np.ndarray | None = None  # (P, 6) d e / d q (joint noise), per point
+    de_pose: np.ndarray | None = None  # (P, 6) d e / d xi_flange (right perturbation)
+    J_q: np.ndarray | None = None  # (M, 6, 6) flange body Jacobian of each image: d e / d q = de_pose J_q
     w2: np.ndarray | None = None  # (M,) interpolation weight factor of each image's joint noise
     robust_w: np.ndarray | None = None  # (P,) robust weights (1 inside the threshold)
+    s: np.ndarray | None = None  # (P,) foot-point arc lengths (for the next evaluation's s_guess)
 
 
 def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], robot: Robot, params: tuple[int, ...],
                    plane: PlaneFrame, curve: ReferenceCurve, X: np.ndarray, dt: float, dz: float, da: float,
                    c: np.ndarray | None, coefs: np.ndarray, pixel_sigma: float = 1.0, robust: str = "none",
-                   robust_k: float = 3.0, jacobians: bool = False) -> LineEvaluation:
+                   robust_k: float = 3.0, jacobians: bool = False, s_guess: np.ndarray | None = None) -> LineEvaluation:
     """Evaluate all line points.
 
     Parameters
@@ -145,35 +131,49 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
         Time offset (s), scale error, rotation error about the optical axis (rad).
     coefs : ndarray, shape (n_coefficients,)
         Spline coefficients of the curve's normal offsets (m).
+    s_guess : ndarray, shape (P,), optional
+        Foot-point arc lengths of a previous evaluation (skips the KD-tree search).
     """
     T_bf, V, J_c, J_q, w2 = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c)
     XR = X @ rot_z(da)
     T_cam = T_bf @ XR  # (M, 4, 4)
-    img = images.image
-    R, cc = T_cam[img, :3, :3], T_cam[img, :3, 3]
-    p, D_cam, D_dz = reconstruct(R, cc, images.rays, plane, dz, jacobians)
+    img, rays, n = images.image, images.rays, plane.normal
+    R = T_cam[img, :3, :3]
+    n_cam = (np.swapaxes(T_cam[:, :3, :3], 1, 2) @ n)[img]  # plane normal in the camera frame
+    n_ray = np.einsum("pi,pi->p", n_cam, rays)
+    lam = ((plane.offset - T_cam[:, :3, 3] @ n)[img]) / n_ray  # the ray meets the plane at c + lam R ray
+    cc = T_cam[img, :3, 3]
+    d = (R @ rays[:, :, None])[:, :, 0]
+    scale = 1.0 + dz
+    p = cc + (scale * lam)[:, None] * d
     p2 = plane.to_2d(p)
-    s, r, t, nrm = curve.foot(p2)
+    s, r, t, nrm = curve.foot(p2, s_guess)
     idx, B, dB = curve.basis(s)
     w = np.sum(B * coefs[idx], axis=1)
     e = images.k_px * (np.einsum("ij,ij->i", p2 - r, nrm) - w)
     rw = sqrt_weights(np.abs(e) / pixel_sigma, robust, robust_k) ** 2
     if not jacobians:
-        return LineEvaluation(e, robust_w=rw)
-    k = images.k_px[:, None]
+        return LineEvaluation(e, robust_w=rw, s=s)
+    k = images.k_px
     dw = np.sum(dB * coefs[idx], axis=1)
-    g3 = (nrm - dw[:, None] * t) @ plane.E.T  # d e_m / d p: the foot point slides along the reference
-    de_cam = np.einsum("pi,pij->pj", g3, D_cam) * k  # (P, 6)
-    # Right perturbations: T_cam = T_bf X Rz(da)  ->  xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; da: e_z.
+    g3 = (nrm - dw[:, None] * t) @ plane.E.T  # d e_m / d p (base): the foot point slides along the reference
+    g_cam = (np.swapaxes(R, 1, 2) @ g3[:, :, None])[:, :, 0]
+    g_d = np.einsum("pi,pi->p", g3, d)
+    # Right perturbation [w, v] of T_base_camera: c' = c + R v, ray' = ray + w x ray.
+    dlam_dw = -(lam / n_ray)[:, None] * np.cross(rays, n_cam)
+    dlam_dv = -n_cam / n_ray[:, None]
+    de_cam = np.empty((len(e), 6))
+    de_cam[:, :3] = scale * (g_d[:, None] * dlam_dw + lam[:, None] * np.cross(rays, g_cam))
+    de_cam[:, 3:] = g_cam + scale * g_d[:, None] * dlam_dv
+    de_cam *= k[:, None]
+    # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
     de_bf = de_cam @ adjoint(np.linalg.inv(XR))
-    de_X = de_cam @ adjoint(rot_z(-da))
     m = J_c.shape[2]
     J_cal = np.empty((len(e), 9 + m))
-    J_cal[:, :6] = de_X
+    J_cal[:, :6] = de_cam @ adjoint(rot_z(-da))
     J_cal[:, 6] = np.einsum("pi,pi->p", de_bf, V[img])
-    J_cal[:, 7] = np.einsum("pi,pi->p", g3, D_dz) * k[:, 0]
+    J_cal[:, 7] = k * lam * g_d
     J_cal[:, 8] = de_cam[:, 2]
     if m:
         J_cal[:, 9:] = np.einsum("pi,pij->pj", de_bf, J_c[img])
-    U = np.einsum("pi,pij->pj", de_bf, J_q[img])
-    return LineEvaluation(e, J_cal, idx, -B * k, U, w2, rw)
+    return LineEvaluation(e, J_cal, idx, -B * k[:, None], de_bf, J_q, w2, rw, s)

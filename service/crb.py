@@ -15,12 +15,14 @@ import numpy as np
 
 from service.estimate import hand_eye_covariance_flange
 from service.solver import marginals
-from service.graph import INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, ProblemSpec, build_board_problem, flange_key
+from service.graph import (DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView, ProblemSpec,
+                           build_board_problem, flange_key)
 
 
 def hand_eye_crb(spec: ProblemSpec, views: list[BoardView], T_flange_camera: np.ndarray, T_base_target: np.ndarray,
                  T_base_flange: list[np.ndarray], dh_corrections: np.ndarray | None = None,
-                 theta: np.ndarray | None = None) -> np.ndarray:
+                 theta: np.ndarray | None = None, moving: list[MovingView] = (),
+                 joints: tuple[np.ndarray, np.ndarray] | None = None, time_offset: float = 0.0) -> np.ndarray:
     """Bound on the covariance of X (6, 6), flange frame, ``[rot (rad), trans (m)]``.
 
     Parameters
@@ -35,8 +37,10 @@ def hand_eye_crb(spec: ProblemSpec, views: list[BoardView], T_flange_camera: np.
         True DH corrections (true minus the Setup's DH), ``DH_PARAMS`` per link.
     theta : ndarray, optional
         True intrinsics when they are estimated.
+    moving, joints, time_offset
+        Board images taken in motion, the joint states, and the true dt.
     """
-    problem = build_board_problem(dataclasses.replace(spec, robust="none"), views)
+    problem = build_board_problem(dataclasses.replace(spec, robust="none"), views, moving, joints, time_offset)
     truth = gtsam.Values()
     truth.insert(X_KEY, gtsam.Pose3(T_flange_camera))
     truth.insert(TARGET_KEY, gtsam.Pose3(T_base_target))
@@ -47,6 +51,8 @@ def hand_eye_crb(spec: ProblemSpec, views: list[BoardView], T_flange_camera: np.
         if dh_corrections is not None:
             c = np.asarray(dh_corrections)[list(problem.kinematic_params)]
         truth.insert(OFFSETS_KEY, c)
+    if problem.values.exists(DT_KEY):
+        truth.insert(DT_KEY, np.array([time_offset]))
     if problem.values.exists(INTRINSICS_KEY):
         truth.insert(INTRINSICS_KEY, spec.camera.theta if theta is None else np.asarray(theta))
     cov = marginals(problem.graph, truth).marginalCovariance(X_KEY)

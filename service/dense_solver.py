@@ -117,7 +117,7 @@ class DenseResult:
 
 
 def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, blocks: list,
-                              max_iterations: int = 50, rel_tol: float = 1e-9, lam0: float = 1e-4,
+                              max_iterations: int = 50, rel_tol: float = 1e-8, lam0: float = 1e-4,
                               progress=None) -> DenseResult:
     """Minimize graph error + 0.5 sum of blocks' chi2; returns values, what it took, and the covariance."""
     t0 = time.perf_counter()

@@ -49,6 +49,7 @@ class EstimatorConfig:
     # "held": line images use the robot as the board calibration corrected it (the DH corrections
     # stay the board's); "joint": the lines re-estimate them too (docs/design.md says why not by default).
     line_kinematics: str = "held"
+    coarse_images: int = 2000  # more line images than this: solve on a subsample first
     min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
     line: LineConfig = dataclasses.field(default_factory=LineConfig)
 
@@ -211,6 +212,13 @@ class Estimator:
             values.insert(key, v)
         problem.graph = graph
         problem.prior_sigmas.update(data.prior_sigmas)
+        system = data.block.system
+        if system.images.n_images > self.config.coarse_images:
+            # Coarse to fine: the first, most nonlinear steps (dt from 0 to its value moves every line
+            # point by millimetres) on every k-th image, then the whole set from there.
+            stride = int(np.ceil(system.images.n_images / self.config.coarse_images))
+            coarse = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
+            values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(data.block, system=coarse)]).values
         res = levenberg_marquardt_dense(graph, values, [data.block])
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)

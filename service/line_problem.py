@@ -130,7 +130,7 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     T_bf = exposure_flange_poses(spec.robot, stamps_j, joints[1], stamps + dt0, params, c)[0]
     T_cam = T_bf @ X
     R, cc = T_cam[image, :3, :3], T_cam[image, :3, 3]
-    p = reconstruct(R, cc, rays, plane, 0.0)[0]
+    p = reconstruct(R, cc, rays, plane, 0.0)
     p2 = plane.to_2d(p)
     curve = ReferenceCurve.from_polyline(order_points_along_curve(p2), config.knot_spacing)
     _, _, _, nrm = curve.foot(p2)

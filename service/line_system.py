@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
 from factors.kinematics import Robot
 from factors.line_curve import PlaneFrame, ReferenceCurve
@@ -64,6 +65,9 @@ class LineSystem:
     robust_k: float = 3.0
     chunk_images: int = 2000
 
+    def __post_init__(self):
+        self._s_cache: dict[int, np.ndarray] = {}  # foot-point arc lengths per chunk, from the last evaluation
+
     def evaluate(self, st: LineState, jacobians: bool = True) -> LineNormal:
         """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``."""
         K = self.curve.n_coefficients
@@ -76,58 +80,69 @@ class LineSystem:
             imgs = self.images.chunk(a, min(a + self.chunk_images, self.images.n_images))
             ev = line_residuals(imgs, self.joints, self.robot, self.params, self.plane, self.curve, st.X, st.dt,
                                 st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
-                                jacobians=True)
+                                jacobians=True, s_guess=self._s_cache.get(a))
+            self._s_cache[a] = ev.s
             self._accumulate(imgs, ev, out, jacobians, K)
         return out
 
     def _accumulate(self, imgs: LineImages, ev, out: LineNormal, jacobians: bool, K: int) -> None:
         lam = ev.robust_w / self.pixel_sigma**2  # (P,) per-point information
         e = ev.e
-        starts = np.searchsorted(imgs.image, np.arange(imgs.n_images))
+        P, M = len(e), imgs.n_images
+        starts = np.searchsorted(imgs.image, np.arange(M))
         chi2 = float(np.sum(lam * e * e))
         corr = self.joint_sigma > 0
         if corr:
-            lU = lam[:, None] * ev.U  # (P, 6)
-            S = np.add.reduceat(np.einsum("pi,pj->pij", lU, ev.U), starts, axis=0)
-            S += np.eye(6)[None] / (self.joint_sigma**2 * ev.w2[:, None, None])
-            Ue = np.add.reduceat(lU * e[:, None], starts, axis=0)  # (M, 6)
+            # Sums over each image's points in the flange tangent first, then through J_q (6x6 per image):
+            # U = de_pose J_q is never formed per point.
+            Jq, JqT = ev.J_q, np.swapaxes(ev.J_q, 1, 2)
+            lD = lam[:, None] * ev.de_pose  # (P, 6)
+            G = np.add.reduceat(lD[:, :, None] * ev.de_pose[:, None, :], starts, axis=0)
+            S = JqT @ G @ Jq + np.eye(6)[None] / (self.joint_sigma**2 * ev.w2[:, None, None])
+            Ue = (JqT @ np.add.reduceat(lD * e[:, None], starts, axis=0)[:, :, None])[:, :, 0]  # (M, 6)
             Sinv = np.linalg.inv(S)
             SUe = np.einsum("mij,mj->mi", Sinv, Ue)
             chi2 -= float(np.sum(Ue * SUe))
         out.chi2 += chi2
         if not jacobians:
             return
-        J, idx, Jw = ev.J_cal, ev.coef_idx, ev.J_coef
+        J = ev.J_cal
+        # The coefficient columns as a sparse (P, K) matrix: 4 B-spline entries per row.
+        Sw = scipy.sparse.csr_matrix((ev.J_coef.ravel(), ev.coef_idx.ravel(), np.arange(0, 4 * P + 1, 4)),
+                                     shape=(P, K))
         lJ = lam[:, None] * J
         out.H_cal += lJ.T @ J
         out.eta_cal -= lJ.T @ e
-        lJw = lam[:, None] * Jw  # (P, 4)
-        for a in range(4):
-            np.add.at(out.H_cal_w.T, idx[:, a], lJ * Jw[:, a:a + 1])
-            np.add.at(out.eta_w, idx[:, a], -lJw[:, a] * e)
-            for b in range(4):
-                np.add.at(out.H_w, (idx[:, a], idx[:, b]), lJw[:, a] * Jw[:, b])
+        out.H_cal_w += (Sw.T @ lJ).T
+        lSw = Sw.multiply(lam[:, None]).tocsr()
+        out.H_w += (Sw.T @ lSw).toarray()
+        out.eta_w -= Sw.T @ (lam * e)
         if not corr:
             return
         # Woodbury correction per image: H -= A S^-1 A^T, eta += A S^-1 U^T Lambda e, A = J^T Lambda U.
-        A_cal = np.add.reduceat(np.einsum("pi,pj->pij", J, lU), starts, axis=0)  # (M, n_cal, 6)
+        A_cal = np.add.reduceat(J[:, :, None] * lD[:, None, :], starts, axis=0) @ Jq  # (M, n_cal, 6)
         AS = np.einsum("mij,mjk->mik", A_cal, Sinv)
         out.H_cal -= np.einsum("mik,mjk->ij", AS, A_cal)
         out.eta_cal += np.einsum("mik,mk->i", A_cal, SUe)
         # Coefficient part in local slots: slot = idx - first index of the image.
-        i0 = np.minimum.reduceat(idx.min(axis=1), starts)
-        slot = idx - i0[imgs.image][:, None]
+        i0 = np.minimum.reduceat(ev.coef_idx.min(axis=1), starts)
+        slot = ev.coef_idx - i0[imgs.image][:, None]
         L = int(slot.max()) + 1
-        A_w = np.zeros((imgs.n_images, L, 6))
-        for a in range(4):
-            np.add.at(A_w, (imgs.image, slot[:, a]), Jw[:, a:a + 1] * lU)
+        flat = (imgs.image[:, None] * L + slot).ravel()  # (4P,) image-slot index of each entry
+        vals = (ev.J_coef[:, :, None] * lD[:, None, :]).reshape(-1, 6)  # (4P, 6)
+        A_w = np.stack([np.bincount(flat, vals[:, j], minlength=M * L) for j in range(6)], axis=1).reshape(M, L, 6)
+        A_w = A_w @ Jq
         AwS = np.einsum("mli,mij->mlj", A_w, Sinv)
         cross = np.einsum("mci,mli->mcl", AS, A_w)  # (M, n_cal, L)
         ww = np.einsum("mli,mki->mlk", AwS, A_w)  # (M, L, L)
-        cols = i0[:, None] + np.arange(L)[None, :]  # (M, L) global coefficient index of each slot
+        cols = i0[:, None] + np.arange(L)[None, :]  # (M, L) global coefficient of each slot
         valid = cols < K
-        colc = np.minimum(cols, K - 1)
-        np.add.at(out.H_cal_w.T, colc.ravel(), -(cross * valid[:, None, :]).transpose(0, 2, 1).reshape(-1, cross.shape[1]))
-        np.add.at(out.eta_w, colc.ravel(), (np.einsum("mli,mi->ml", A_w, SUe) * valid).ravel())
-        vv = valid[:, :, None] & valid[:, None, :]
-        np.add.at(out.H_w, (np.repeat(colc, L, axis=1).ravel(), np.tile(colc, (1, L)).ravel()), -(ww * vv).ravel())
+        colc = np.where(valid, cols, 0)
+        n_cal = J.shape[1]
+        for c in range(n_cal):
+            out.H_cal_w[c] -= np.bincount(colc.ravel(), (cross[:, c, :] * valid).ravel(), minlength=K)
+        out.eta_w += np.bincount(colc.ravel(), (np.einsum("mli,mi->ml", A_w, SUe) * valid).ravel(), minlength=K)
+        vv = (valid[:, :, None] & valid[:, None, :]).ravel()
+        rows = np.repeat(colc, L, axis=1).ravel()
+        colsf = np.tile(colc, (1, L)).ravel()
+        out.H_w -= np.bincount(rows * K + colsf, (ww.ravel() * vv), minlength=K * K).reshape(K, K)

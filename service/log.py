@@ -280,11 +280,12 @@ def _iter_indexed(f, topics: frozenset[str]) -> Iterator[LogRecord]:
     setup = None
     if SETUP_TOPIC in topics and next(reader.iter_messages(topics=[SETUP_TOPIC]), None) is None:
         setup = _setup_metadata(reader.iter_metadata())
-    records = (
-        LogRecord(channel.topic, message.log_time, message.data)
-        for _, channel, message in reader.iter_messages(topics=sorted(topics), log_time_order=True)
-    )
-    yield from _with_setup(records, setup)
+    # File order, then a stable sort by log time: mcap's log_time_order merges chunks through a
+    # Python heap (7 s of a 180k-message log); logs are nearly sorted already, so timsort is ~linear.
+    records = [LogRecord(channel.topic, message.log_time, message.data)
+               for _, channel, message in reader.iter_messages(topics=sorted(topics), log_time_order=False)]
+    records.sort(key=lambda r: r.log_time_ns)
+    yield from _with_setup(iter(records), setup)
 
 
 def _iter_stream(f, topics: frozenset[str], path: Path) -> Iterator[LogRecord]:

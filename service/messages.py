@@ -20,6 +20,7 @@ not by a schema library.
 
 from __future__ import annotations
 
+import contextvars
 import json
 import logging
 import math
@@ -36,6 +37,7 @@ from factors.kinematics import Robot
 logger = logging.getLogger(__name__)
 
 TOPICS = ("setup", "joint_states", "camera/target", "camera/line")
+_NO_BOOLS: contextvars.ContextVar[bool] = contextvars.ContextVar("eyesync_no_bools", default=False)
 
 MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
 MAX_POINTS = 100_000
@@ -214,8 +216,17 @@ def parse(topic: str, payload: bytes | str | dict):
     parser = _PARSERS.get(topic)
     if parser is None:
         raise MessageError("unknown_topic", f"{topic!r}: unknown topic, expected one of {', '.join(TOPICS)}", topic)
+    obj = None
     try:
-        return parser(_load(payload))
+        obj = _load(payload)
+        # The array fast path below cannot tell JSON true/false from 1/0 (numpy casts them):
+        # allow it only when the text holds neither word.
+        raw = payload if isinstance(payload, (bytes, bytearray)) else (payload.encode() if isinstance(payload, str) else b"true")
+        token = _NO_BOOLS.set(b"true" not in raw and b"false" not in raw)
+        try:
+            return parser(obj)
+        finally:
+            _NO_BOOLS.reset(token)
     except MessageError as e:
         # Raised from deep helpers without the topic; prefix it once here.
         raise MessageError(e.reason, f"{topic}: {e}", topic) from None
@@ -343,6 +354,9 @@ def _vector(x, n: int | tuple[int, ...], path: str, what: str) -> np.ndarray:
     x = _list(x, path, what)
     if len(x) not in counts:
         raise MessageError("wrong_length", f"{path} must be {what}, got {_numbers(len(x))}")
+    fast = _fast_array(x, (len(x),))
+    if fast is not None:
+        return fast
     return np.array([_number(v, f"{path}[{i}]") for i, v in enumerate(x)], dtype=float)
 
 
@@ -354,12 +368,32 @@ def _matrix(x, rows: int, cols: int, path: str) -> np.ndarray:
     return np.stack([_vector(r, cols, f"{path}[{i}]", f"a row of {cols} numbers") for i, r in enumerate(x)])
 
 
+def _fast_array(x, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``x`` as a finite float array of ``shape`` when it plainly is one (no bools in the text), else None.
+
+    Element-by-element validation costs ~100 us per 30-point detection; a 10-minute log
+    holds 180k messages. Anything unusual falls back to the slow path and its precise errors.
+    """
+    if not _NO_BOOLS.get():
+        return None
+    try:
+        a = np.array(x)
+    except (ValueError, TypeError):
+        return None
+    if a.shape != shape or a.dtype.kind not in "fi" or (a.dtype.kind == "f" and not np.isfinite(a).all()):
+        return None
+    return a.astype(float, copy=False)
+
+
 def _points(x, dim: int, path: str, label: str) -> np.ndarray:
     """A list of points of ``dim`` numbers each, shape (N, dim).
 
     The point count is checked by the caller (``too_large`` first) so that a
     huge list is refused before it is walked.
     """
+    fast = _fast_array(x, (len(x), dim))
+    if fast is not None:
+        return fast
     out = np.empty((len(x), dim))
     for i, p in enumerate(x):
         p = _list(p, f"{path}[{i}]", label)

@@ -91,7 +91,8 @@ def test_joint_noise_direction(scene):
         args = (images, None, KR6_R900_NOMINAL, PARAMS, plane, curve, st.X, st.dt, st.dz, st.da, st.c, st.coefs)
         plus = line_residuals(*args[:1], (stamps, positions + dq), *args[2:]).e
         minus = line_residuals(*args[:1], (stamps, positions - dq), *args[2:]).e
-        np.testing.assert_allclose(ev.U[:, j], (plus - minus) / (2 * eps), rtol=1e-4, atol=1e-2)
+        U = np.einsum("pi,pij->pj", ev.de_pose, ev.J_q[images.image])
+        np.testing.assert_allclose(U[:, j], (plus - minus) / (2 * eps), rtol=1e-4, atol=1e-2)
 
 
 def test_normal_equations_equal_brute_force(scene):
@@ -111,7 +112,8 @@ def test_normal_equations_equal_brute_force(scene):
     chi2 = 0.0
     for i in range(images.n_images):
         r = images.image == i
-        Sig = sigma**2 * np.eye(r.sum()) + sigma_q**2 * ev.w2[i] * ev.U[r] @ ev.U[r].T
+        U = ev.de_pose[r] @ ev.J_q[i]
+        Sig = sigma**2 * np.eye(r.sum()) + sigma_q**2 * ev.w2[i] * U @ U.T
         Si = np.linalg.inv(Sig)
         H += J[r].T @ Si @ J[r]
         eta -= J[r].T @ Si @ ev.e[r]
