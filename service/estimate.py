@@ -55,8 +55,13 @@ def make_estimate(spec: ProblemSpec, problem: Problem, values: gtsam.Values, mar
         est["hand_eye_sigma"] = {"rot": s[:3].tolist(), "trans": s[3:].tolist()}
         est["hand_eye_covariance"] = C.tolist()
 
+    weak = stats.get("weakly_excited", [])
     for name, key in (("time_offset", DT_KEY), ("scale_error", DZ_KEY), ("rotation_error", DA_KEY)):
-        if values.exists(key):
+        if name in weak:
+            est[name] = _unknown(
+                f"the line stayed near the image centre (rms {stats['line_lateral_rms_m'] * 1e3:.1f} mm on the "
+                f"plane): {name} needs {_WHAT[name]}", undetermined, name)
+        elif values.exists(key):
             est[name] = _scalar(name, key, problem, values, marginals, ratio, undetermined)
         else:
             reason = {"time_offset": "no camera images taken while the robot moved",

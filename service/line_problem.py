@@ -36,6 +36,10 @@ class LineConfig:
     offset_prior_sigma: float = 0.01  # m, weak prior on each curve offset
     smoothness_sigma: float = 1e-3  # m, on each second difference of the offsets
     outlier_px: float = 4.0  # px from its image's smooth line: a gross outlier, dropped
+    # Below this rms lateral position of the line in the images (m on the plane), dz and dt are not
+    # reported: with the line held at the image centre they are only weakly tied to the data, and
+    # tiny model errors decide them (a line-following-only log measured 4 sigma errors).
+    min_lateral_rms: float = 0.01
 
 
 @dataclass
@@ -82,6 +86,7 @@ class LineData:
     used: int
     skipped: int
     outliers: int  # points dropped as gross outliers of their image
+    lateral_rms: float  # m: rms distance of the line points from the image centre column, on the plane
 
 
 def _second_difference(n: int) -> np.ndarray:
@@ -157,4 +162,5 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pix),
              curve.length, K)
     return LineData(LineBlock(system, c is not None), priors, initial,
-                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(bad.sum()))
+                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(bad.sum()),
+                    float(np.sqrt(np.mean((rays[:, 0] * depth) ** 2))))

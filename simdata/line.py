@@ -806,7 +806,8 @@ def _setup(camera: Camera, scenario, rng_prior: np.random.Generator, pixel_sigma
         "camera": _setup_camera(camera, scenario.intrinsics_sigma, rng_prior),
         "line_plane": {"normal": list(LINE_PLANE_NORMAL), "offset": LINE_PLANE_OFFSET},
         "joint_sigma": float(scenario.joint_noise if scenario.joint_noise > 0.0 else 1e-6),
-        "pixel_sigma": float(pixel_sigma),
+        # The contract wants a positive sigma: noise-free data declares a small one (as simdata.board does).
+        "pixel_sigma": float(max(pixel_sigma, 0.01)),
     }
     if scenario.hand_eye_prior:
         sigma_rot, sigma_trans = 0.05, 0.01
