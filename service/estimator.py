@@ -46,9 +46,10 @@ class EstimatorConfig:
     static_window: float = 0.05  # s either side of a board image over which that rate is fitted
     init_method: str = "PARK"  # OpenCV hand-eye method for the initial value
     undetermined_ratio: float = 0.5  # posterior sigma / prior sigma above this: the data did not determine it
-    # "held": line images use the robot as the board calibration corrected it (the DH corrections
-    # stay the board's); "joint": the lines re-estimate them too (docs/design.md says why not by default).
-    line_kinematics: str = "held"
+    # Which robot the line images are seen with (docs/design.md): "contract" = the Setup's DH plus the
+    # estimated joint offsets, as any contract client computes the flange pose; "held" = with every DH
+    # correction of the board calibration; "joint" = the lines re-estimate the corrections too.
+    line_kinematics: str = "contract"
     coarse_images: int = 2000  # more line images than this: solve on a subsample first
     min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
     line: LineConfig = dataclasses.field(default_factory=LineConfig)
@@ -196,10 +197,16 @@ class Estimator:
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
         setup = self.setup
         line_spec, line_params = dense_spec, problem.kinematic_params
-        if self.config.line_kinematics == "held" and c is not None:
-            # The lines see the robot as the board views corrected it; they do not move the corrections.
+        mode = self.config.line_kinematics
+        if mode not in ("contract", "held", "joint"):
+            raise EyesyncError(f"line_kinematics must be contract, held or joint, got {mode!r}")
+        if mode != "joint" and c is not None:
+            # The lines see a fixed robot: "contract" = the Setup's DH with the estimated joint offsets,
+            # the flange pose any client of the contract computes; "held" = every board correction.
             delta = np.zeros(24)
             delta[list(problem.kinematic_params)] = c
+            if mode == "contract":
+                delta[[i for i in range(24) if i % 4 != 0]] = 0.0
             line_spec = dataclasses.replace(dense_spec, robot=dense_spec.robot.with_dh_corrections(delta))
             line_params, c = (), None
         data = build_line_data(line_spec, line_params, self.lines, joints, theta,
