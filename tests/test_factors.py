@@ -82,3 +82,18 @@ def test_pose_covariance_is_joint_noise_through_the_jacobian():
     emp = np.cov(xi.T)
     scale = np.sqrt(np.outer(np.diag(C), np.diag(C)))
     assert np.abs((emp - C) / scale).max() < 0.1
+
+
+def test_moving_board_factor_jacobians():
+    from factors.moving_board_factor import moving_board_factor
+
+    uv, p_t, values = _scene(np.random.default_rng(5))
+    stamps = np.arange(0.0, 0.2, 0.004)
+    positions = Q + np.outer(stamps, [0.1, -0.2, 0.15, 0.3, -0.1, 0.2])
+    values.insert(6, np.array([0.012]))
+    params = (4, 8, 12, 16)
+    for key_c, key_theta in ((None, None), (4, 3)):
+        f = moving_board_factor(uv, p_t, (stamps, positions), 0.08, KR6_R900_NOMINAL, params, 0, 2, 6, key_c,
+                                key_theta, THETA, 0.5, 0.5, 2e-5, 0.012, np.zeros(4), values.atPose3(0),
+                                values.atPose3(2))
+        assert_jacobians_match(f, values, eps=1e-7)
