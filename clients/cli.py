@@ -82,9 +82,10 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from clients.demo import run_board_demo
+    from clients.demo import run_board_demo, run_sync_demo
 
     run_board_demo(args.out, seed=args.seed, views=args.views)
+    run_sync_demo(args.out, seed=args.seed)
     return 0
 
 
@@ -144,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="file to write (default stdout)")
     e.set_defaults(func=_cmd_export)
 
-    d = sub.add_parser("demo", help="simulate a board calibration, log it, solve it, compare with the truth")
+    d = sub.add_parser("demo", help="simulated board calibration and synchronization: log, solve, compare with the truth")
     d.add_argument("--out", default="eyesync-demo", help="folder for the log, truth, Estimate and plot")
     d.add_argument("--views", type=int, default=12)
     d.add_argument("--seed", type=int, default=1)

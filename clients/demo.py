@@ -64,6 +64,31 @@ def run_board_demo(out_dir: str, seed: int = 1, views: int = 12) -> dict:
     return {"rows": rows, "estimate": str(out / "board.json"), "plot": str(plot), "truth": str(truth_path)}
 
 
+def run_sync_demo(out_dir: str, seed: int = 1) -> dict:
+    """The three phases of Lange & Hirzinger in one simulated log; eyesync's dt, dz, da against the truth."""
+    from clients.simfiles import write_simulation
+    from simdata.line import LineScenario, simulate_line
+
+    out = Path(out_dir)
+    sim = simulate_line(LineScenario(seed=seed))
+    log_path, _ = write_simulation(sim, str(out / "three_phases.mcap"), None)
+    print(f"\nsimulated the paper's three phases (8 board views, test motion, line following at 0.7 m/s) -> {log_path}")
+    estimate = estimator_from_log(log_path).solve()
+    (out / "three_phases.json").write_text(json.dumps(estimate, indent=1))
+    t, h = sim.truth, sim.truth["height_m"]
+    rows = [("time offset dt (ms)", "time_offset", 1e3), ("distance error dz*h (mm)", "scale_error", h * 1e3),
+            ("rotation error da (mrad)", "rotation_error", 1e3)]
+    print("\n| parameter | truth | eyesync | 1-sigma |\n|---|---|---|---|")
+    for label, key, k in rows:
+        v = estimate[key]
+        got = "null" if v["value"] is None else f"{v['value'] * k:.4f}"
+        sig = "" if v["sigma"] is None else f"{v['sigma'] * k:.4f}"
+        print(f"| {label} | {t[key] * k:.4f} | {got} | {sig} |")
+    print(f"(no phase markers given; solved in {estimate['stats']['solver']['seconds']:.2f} s; "
+          f"Estimate -> {out / 'three_phases.json'})")
+    return {"estimate": str(out / "three_phases.json")}
+
+
 def plot_summary(estimator, estimate: dict, rows: list, path: Path) -> Path:
     """Two panels: hand-eye translation error per method; corner residuals against the noise model."""
     import matplotlib

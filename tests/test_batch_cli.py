@@ -117,3 +117,13 @@ def test_many_logs_in_parallel(tmp_path):
     results = solve_logs(logs, str(tmp_path / "out"), jobs=2, progress=None)
     assert all(r.error is None for r in results)
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["log1.json", "log2.json"]
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    r = run(["demo", "--out", str(tmp_path), "--views", "8"])
+    assert r.returncode == 0, r.stderr
+    for name in ("board.mcap", "board.truth.json", "board.json", "board_calibration.png", "three_phases.json"):
+        assert (tmp_path / name).exists(), name
+    assert "| eyesync |" in r.stdout and "time offset dt (ms)" in r.stdout
+    estimate = json.loads((tmp_path / "three_phases.json").read_text())
+    assert abs(estimate["time_offset"]["value"] - 0.010) < 4 * estimate["time_offset"]["sigma"]
