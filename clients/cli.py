@@ -89,6 +89,62 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _zenoh_options(args):
+    from service.zenoh_io import DEFAULT_ENDPOINT, ZenohOptions
+
+    listen, connect = list(args.listen or []), list(args.connect or [])
+    if args.command == "serve" and not listen and not connect:
+        listen = [DEFAULT_ENDPOINT]  # embedded default: a peer on loopback
+    if args.command == "query" and not listen and not connect:
+        connect = [DEFAULT_ENDPOINT]
+    return ZenohOptions(args.mode, listen, connect)
+
+
+def _cmd_serve(args) -> int:
+    import signal
+    import threading
+
+    from service.server import EyesyncService, ServiceConfig
+
+    setup = None
+    if args.config:
+        try:
+            setup = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise EyesyncError(f"cannot read config {args.config}: {err}") from None
+        setup = setup.get("setup", setup)
+    cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
+                        log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service = EyesyncService(cfg).start()
+    print(f"eyesync serving robot {args.robot!r} on {cfg.zenoh.listen or cfg.zenoh.connect}; "
+          f"log {service.log_path or args.log_dir or 'off'}; Ctrl-C to stop", flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        service.stop()
+    print("eyesync stopped; log closed", flush=True)
+    return 0
+
+
+def _cmd_query(args) -> int:
+    from clients.query import run_query
+
+    run_query(args.robot, args.prefix, _zenoh_options(args), args.watch, args.json, args.status, args.period)
+    return 0
+
+
+def _add_zenoh_args(p) -> None:
+    p.add_argument("--robot", default="robot1", help="robot id (letters, digits, _ and -)")
+    p.add_argument("--prefix", default="eyesync", help="key prefix")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer", help="zenoh mode")
+    p.add_argument("--listen", action="append", help="zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--connect", action="append", help="zenoh endpoint to connect to (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="eyesync", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -144,6 +200,21 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--format", choices=["urdf", "opencv-yaml"], required=True)
     e.add_argument("--out", help="file to write (default stdout)")
     e.set_defaults(func=_cmd_export)
+
+    sv = sub.add_parser("serve", help="the live service: estimates from the robot's messages over Zenoh")
+    _add_zenoh_args(sv)
+    sv.add_argument("--config", help="JSON file with a Setup (or {\"setup\": ...}) used until one arrives")
+    sv.add_argument("--log-dir", help="folder for the MCAP logs (replayed on restart)")
+    sv.add_argument("--min-period", type=float, default=1.0, help="seconds between estimate updates")
+    sv.set_defaults(func=_cmd_serve)
+
+    qy = sub.add_parser("query", help="print the current estimate of a running service")
+    _add_zenoh_args(qy)
+    qy.add_argument("--watch", action="store_true", help="repeat every --period s")
+    qy.add_argument("--period", type=float, default=1.0)
+    qy.add_argument("--json", action="store_true", help="JSON for scripts")
+    qy.add_argument("--status", action="store_true", help="also the service's status")
+    qy.set_defaults(func=_cmd_query)
 
     d = sub.add_parser("demo", help="simulated board calibration and synchronization: log, solve, compare with the truth")
     d.add_argument("--out", default="eyesync-demo", help="folder for the log, truth, Estimate and plot")

@@ -1,0 +1,80 @@
+"""``eyesync query``: the current Estimate (and status) of a running service, as a table or JSON."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import zenoh
+
+from factors.errors import EyesyncError
+from service.zenoh_io import ZenohOptions, check_id, key
+
+
+def fetch(robot: str, prefix: str, options: ZenohOptions, what: str = "estimate", timeout: float = 3.0,
+          session=None) -> dict:
+    """One ``get`` on ``<prefix>/<robot>/<what>``; raises EyesyncError when nothing (or an error) answers."""
+    check_id("robot id", robot)
+    own = session is None
+    session = session or zenoh.open(options.config())
+    try:
+        for reply in session.get(key(prefix, robot, what), timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            raise EyesyncError(f"{what}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+    finally:
+        if own:
+            session.close()
+    raise EyesyncError(f"no eyesync service answered on {key(prefix, robot, what)} within {timeout:g} s")
+
+
+def _fmt(v, scale=1.0, digits=4):
+    return "null" if v is None else f"{v * scale:.{digits}f}"
+
+
+def format_estimate(est: dict) -> str:
+    """A short human-readable table of an Estimate."""
+    lines = [f"estimate at robot time {est.get('stamp', 0.0):.3f} s"]
+    X = est.get("T_flange_camera")
+    if X is None:
+        lines.append("  T_flange_camera   null  (" + est["stats"]["undetermined"].get("T_flange_camera", "") + ")")
+    else:
+        s = est["hand_eye_sigma"]
+        t = [X[i][3] * 1e3 for i in range(3)]
+        lines.append(f"  T_flange_camera   t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] mm  "
+                     f"(1-sigma {', '.join(f'{v * 1e3:.3f}' for v in s['trans'])} mm; "
+                     f"rot {', '.join(f'{v * 1e3:.3f}' for v in s['rot'])} mrad)")
+    for name, unit, k in (("time_offset", "ms", 1e3), ("scale_error", "", 1.0), ("rotation_error", "mrad", 1e3)):
+        v = est.get(name) or {}
+        lines.append(f"  {name:<17} {_fmt(v.get('value'), k)} {unit} +- {_fmt(v.get('sigma'), k)}")
+    jo = est.get("joint_offsets") or {}
+    vals = ", ".join(_fmt(v, 1e3, 3) for v in jo.get("value", []))
+    lines.append(f"  joint_offsets     [{vals}] mrad")
+    st = est.get("stats", {})
+    lines.append(f"  data              {st.get('joint_states', 0)} joint states, {st.get('target_detections', 0)} board, "
+                 f"{st.get('line_detections', 0)} line; rejected {st.get('rejected', {}).get('total', 0)}")
+    for k, why in st.get("undetermined", {}).items():
+        lines.append(f"  not determined    {k}: {why}")
+    return "\n".join(lines)
+
+
+def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_json: bool, status: bool,
+              period: float = 1.0, out=print) -> None:
+    session = zenoh.open(options.config())
+    try:
+        while True:
+            est = fetch(robot, prefix, options, session=session)
+            if as_json:
+                body = {"estimate": est}
+                if status:
+                    body["status"] = fetch(robot, prefix, options, "status", session=session)
+                out(json.dumps(body))
+            else:
+                out(format_estimate(est))
+                if status:
+                    out(json.dumps(fetch(robot, prefix, options, "status", session=session), indent=1))
+            if not watch:
+                return
+            time.sleep(period)
+    finally:
+        session.close()
