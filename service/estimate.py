@@ -59,8 +59,8 @@ def make_estimate(spec: ProblemSpec, problem: Problem, values: gtsam.Values, mar
     for name, key in (("time_offset", DT_KEY), ("scale_error", DZ_KEY), ("rotation_error", DA_KEY)):
         if name in weak:
             est[name] = _unknown(
-                f"the line stayed near the image centre (rms {stats['line_lateral_rms_m'] * 1e3:.1f} mm on the "
-                f"plane): {name} needs {_WHAT[name]}", undetermined, name)
+                f"the line stayed near the image centre (only {stats['line_points_off_centre']} points more than "
+                f"1 cm off it): {name} needs {_WHAT[name]}", undetermined, name)
         elif values.exists(key):
             est[name] = _scalar(name, key, problem, values, marginals, ratio, undetermined)
         else:

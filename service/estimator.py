@@ -230,10 +230,10 @@ class Estimator:
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         weak = []
-        if data.lateral_rms < self.config.line.min_lateral_rms:
+        if data.lateral_points < self.config.line.min_lateral_points:
             weak = ["scale_error"] + ([] if moving else ["time_offset"])
         stats = {"line_detections_used": data.used, "line_detections_skipped": data.skipped,
-                 "line_lateral_rms_m": data.lateral_rms, "weakly_excited": weak,
+                 "line_points_off_centre": data.lateral_points, "weakly_excited": weak,
                  "line_points_outliers": data.outliers,
                  "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
                  "line_reference_length_m": data.block.system.curve.length}

@@ -36,10 +36,12 @@ class LineConfig:
     offset_prior_sigma: float = 0.01  # m, weak prior on each curve offset
     smoothness_sigma: float = 1e-3  # m, on each second difference of the offsets
     outlier_px: float = 4.0  # px from its image's smooth line: a gross outlier, dropped
-    # Below this rms lateral position of the line in the images (m on the plane), dz and dt are not
-    # reported: with the line held at the image centre they are only weakly tied to the data, and
-    # tiny model errors decide them (a line-following-only log measured 4 sigma errors).
-    min_lateral_rms: float = 0.01
+    # dz and dt are reported only when at least ``min_lateral_points`` line points were seen more than
+    # ``lateral_offset`` m (on the plane) from the image centre column: with the line held at the centre
+    # they are only weakly tied to the data and tiny model errors decide them (a line-following-only
+    # log measured 4 sigma errors).
+    lateral_offset: float = 0.01
+    min_lateral_points: int = 200
 
 
 @dataclass
@@ -86,7 +88,7 @@ class LineData:
     used: int
     skipped: int
     outliers: int  # points dropped as gross outliers of their image
-    lateral_rms: float  # m: rms distance of the line points from the image centre column, on the plane
+    lateral_points: int  # line points seen more than ``LineConfig.lateral_offset`` from the image centre column
 
 
 def _second_difference(n: int) -> np.ndarray:
@@ -163,4 +165,4 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
              curve.length, K)
     return LineData(LineBlock(system, c is not None), priors, initial,
                     {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(bad.sum()),
-                    float(np.sqrt(np.mean((rays[:, 0] * depth) ** 2))))
+                    int(np.sum(np.abs(rays[:, 0] * depth) > config.lateral_offset)))
