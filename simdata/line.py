@@ -242,49 +242,16 @@ def _clear_of_board(xy: np.ndarray, margin: float = 0.03) -> bool:
 # --- batched kinematics and IK -----------------------------------------------------
 
 
-def _link_frames_batch(robot: Robot, q: np.ndarray) -> list[np.ndarray]:
-    """``[T_base_1, ..., T_base_flange]`` for joint angles ``q`` (N, 6): each shape (N, 4, 4)."""
-    q = np.atleast_2d(q)
-    n = len(q)
-    frames, T = [], None
-    for link, qi in zip(robot.links, q.T):
-        th = qi + link.theta_offset
-        ct, st = np.cos(th), np.sin(th)
-        ca, sa = np.cos(link.alpha), np.sin(link.alpha)
-        A = np.zeros((n, 4, 4))
-        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * ca, st * sa, link.a * ct
-        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * ca, -ct * sa, link.a * st
-        A[:, 2, 1], A[:, 2, 2], A[:, 2, 3], A[:, 3, 3] = sa, ca, link.d, 1.0
-        T = A if T is None else T @ A
-        frames.append(T)
-    return frames
-
-
 def fk_batch(robot: Robot, q: np.ndarray) -> np.ndarray:
     """Flange poses ``T_base_flange`` for joint angles ``q`` (N, 6) rad: shape (N, 4, 4)."""
-    return _link_frames_batch(robot, q)[-1]
+    return robot.link_transforms_batch(np.atleast_2d(q))[:, -1]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (N, 3) arrays (``np.cross`` costs ~20 us a call in overhead)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
-
-
-def _flange_jacobian_batch(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """As ``Robot.flange_jacobian`` for (N, 6) angles: poses (N, 4, 4), body Jacobians (N, 6, 6), link frames."""
-    frames = _link_frames_batch(robot, q)
-    T = frames[-1]
-    R, p = T[:, :3, :3], T[:, :3, 3]
-    J = np.empty((len(T), 6, 6))
-    for i in range(6):
-        if i == 0:
-            z, o = np.broadcast_to([0.0, 0.0, 1.0], p.shape), np.zeros_like(p)
-        else:
-            z, o = frames[i - 1][:, :3, 2], frames[i - 1][:, :3, 3]
-        J[:, :3, i] = np.einsum("nji,nj->ni", R, z)
-        J[:, 3:, i] = np.einsum("nji,nj->ni", R, _cross(z, p - o))
-    return T, J, frames
+def _flange_jacobian_batch(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses (N, 4, 4), body Jacobians (N, 6, 6) and link frames (N, 6, 4, 4) of angles ``q`` (N, 6)."""
+    q = np.atleast_2d(q)
+    T, J = robot.dh_jacobian_batch(q)
+    return T, J[:, :, 0::4], robot.link_transforms_batch(q)
 
 
 def _pose_error(T: np.ndarray, T_target: np.ndarray) -> np.ndarray:
@@ -358,7 +325,7 @@ def _check_configurations(robot: Robot, q: np.ndarray, floor_z: float, what: str
     _, J, frames = _flange_jacobian_batch(robot, q)
     if np.min(np.linalg.svd(J, compute_uv=False)[:, -1]) <= MIN_SINGULAR_VALUE:
         raise EyesyncError(f"{what}: the path comes near a singularity")
-    if min(float(F[:, 2, 3].min()) for F in frames) <= floor_z + 0.05:
+    if float(frames[:, :, 2, 3].min()) <= floor_z + 0.05:
         raise EyesyncError(f"{what}: a link comes within 5 cm of the table")
 
 
@@ -1113,7 +1080,7 @@ def _look_at_batch(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, rol
     z /= np.linalg.norm(z, axis=1, keepdims=True)
     x = x_hint - (z @ x_hint)[:, None] * z
     x /= np.linalg.norm(x, axis=1, keepdims=True)
-    R = np.stack([x, _cross(z, x), z], axis=2)
+    R = np.stack([x, np.cross(z, x), z], axis=2)
     return R @ _rot_z_batch(roll_rad)
 
 
