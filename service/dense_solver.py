@@ -126,29 +126,28 @@ def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     err0, lam, it, converged = err, lam0, 0, False
     while it < max_iterations:
         it += 1
-        while True:
+        accepted = None
+        while lam <= 1e8:
             dx = _solve_scaled(H, eta, lam)
             if dx is not None:
                 cand = values.retract(layout.to_vector_values(dx))
-                new_err = _assemble(graph, blocks, cand, layout, False)[0]
-                if np.isfinite(new_err) and new_err <= err:
+                # With the Jacobians at once: most steps are accepted, and then they are needed.
+                new = _assemble(graph, blocks, cand, layout, True)
+                if np.isfinite(new[0]) and new[0] <= err:
+                    accepted = (cand, *new)
                     break
             lam *= 10.0
-            if lam > 1e8:
-                break
-        if lam > 1e8:
-            converged = True
+        if accepted is None:
+            converged = True  # no descent left: at a minimum to working precision
             break
-        decrease = err - new_err
-        values, err = cand, new_err
+        decrease = err - accepted[1]
+        values, err, H, eta = accepted
         lam = max(lam / 10.0, 1e-10)
         if progress is not None:
             progress(it, err)
         if decrease <= rel_tol * max(err, 1e-300):
             converged = True
             break
-        err, H, eta = _assemble(graph, blocks, values, layout, True)
-    _, H, _ = _assemble(graph, blocks, values, layout, True)
     info = SolveInfo(it, err0, err, time.perf_counter() - t0, converged)
     log.debug("dense LM: %s", info)
     return DenseResult(values, info, DenseCovariance(covariance(H), layout))
