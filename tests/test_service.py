@@ -123,3 +123,64 @@ def test_serve_cli_stops_cleanly_on_sigterm(tmp_path):
     assert "log closed" in out
     logs = list(tmp_path.glob("r3-*.mcap"))
     assert len(logs) == 1 and logs[0].stat().st_size > 0
+
+
+def _malformed(rng, n):
+    """``n`` hostile payloads: broken JSON, wrong types, NaN/inf, huge arrays, wrong lengths, odd stamps."""
+    good_js = {"stamp": 100.0, "seq": 10**6, "position": [0.1] * 6}
+    kinds = [
+        lambda i: (b"{not json" + bytes([i % 256])),
+        lambda i: json.dumps({**good_js, "seq": 10**6 + i, "position": [0.1] * (i % 6)}).encode(),
+        lambda i: json.dumps({**good_js, "seq": 10**6 + i, "position": ["a"] * 6}).encode(),
+        lambda i: b'{"stamp": NaN, "seq": 1, "position": [0,0,0,0,0,0]}',
+        lambda i: b'{"stamp": 1e300, "seq": 1, "position": [0,0,0,0,0,0]}',
+        lambda i: json.dumps({"stamp": 1.0, "seq": -i - 1, "position": [0] * 6}).encode(),
+        lambda i: json.dumps({"stamp": 1.0, "seq": 1, "corners": [[1, 2]] * 3, "object_points": [[0, 0]] * 3}).encode(),
+        lambda i: json.dumps({"stamp": 1.0, "seq": 1, "points": [[1.0, True]] * 4}).encode(),
+        lambda i: b"[1, 2, 3]",
+        lambda i: json.dumps({"stamp": 1.0, "seq": 1, "points": [[0.0, 0.0]] * 200_001}).encode(),
+    ]
+    topics = ["joint_states", "joint_states", "joint_states", "joint_states", "joint_states", "joint_states",
+              "camera/target", "camera/line", "camera/line", "camera/line"]
+    for i in range(n):
+        k = int(rng.integers(len(kinds))) if i >= len(kinds) else i
+        yield topics[k], kinds[k](i) if k != 9 or i < 20 else kinds[0](i)
+
+
+def test_fuzz_malformed_messages_counted_and_estimate_unchanged(tmp_path, board_sim):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    client = ZenohOptions(connect=[endpoint])
+    rng = np.random.default_rng(0)
+    bad = list(_malformed(rng, 10_000))
+    cfg = ServiceConfig(robot="fz", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, min_period=0.2)
+    with EyesyncService(cfg) as service, zenoh.open(client.config()) as s:
+        time.sleep(0.3)
+        good = board_sim.messages
+        step = len(bad) // len(good) + 1
+        pubs = {}
+        for j, (topic, _, payload) in enumerate(good):
+            pubs.setdefault(topic, s.declare_publisher(key("eyesync", "fz", topic),
+                                                       congestion_control=zenoh.CongestionControl.BLOCK))
+            pubs[topic].put(json.dumps(payload).encode())
+            for t, p in bad[j * step:(j + 1) * step]:
+                pubs.setdefault(t, s.declare_publisher(key("eyesync", "fz", t),
+                                                       congestion_control=zenoh.CongestionControl.BLOCK))
+                pubs[t].put(p)
+        # Another robot's key never reaches this service; a wildcard put does (Zenoh delivers it to every
+        # match) and is validated like any other message.
+        s.put("eyesync/other/joint_states", b"{}")
+        s.put("eyesync/*/joint_states", b"{}")
+        total = len(good) + len(bad) + 1
+        assert wait_for(lambda: sum(service._received.values()) == total and service._queue.empty(), timeout=60)
+        n_cam = sum(1 for t, _, _ in good if t == "camera/target")
+        assert wait_for(lambda: service.latest is not None and service.latest["stats"]["target_detections"] == n_cam)
+        time.sleep(0.5)
+        live = service.latest
+        status = service.status()
+    assert status["rejected"]["total"] == len(bad) + 1
+    assert status["dropped_queue_full"] == 0
+    assert set(status["rejected"]["by_reason"]) >= {"bad_json", "wrong_length", "wrong_type", "non_finite",
+                                                    "out_of_range", "too_large", "not_object"}
+    clean = solve_log(service.log_path)  # the log holds only what was accepted
+    np.testing.assert_allclose(live["T_flange_camera"], clean["T_flange_camera"], atol=1e-9)
