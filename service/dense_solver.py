@@ -118,7 +118,7 @@ class DenseResult:
 
 def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, blocks: list,
                               max_iterations: int = 50, rel_tol: float = 1e-8, lam0: float = 1e-4,
-                              progress=None) -> DenseResult:
+                              progress=None, noise_tol: float = 1e-6) -> DenseResult:
     """Minimize graph error + 0.5 sum of blocks' chi2; returns values, what it took, and the covariance."""
     t0 = time.perf_counter()
     layout = Layout(values)
@@ -130,10 +130,17 @@ def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.V
         while lam <= 1e8:
             dx = _solve_scaled(H, eta, lam)
             if dx is not None:
+                # The quadratic model's predicted decrease: below the cost's own noise there is nothing
+                # left to gain; trying would only meet that noise (and raise lambda step after step).
+                predicted = float(dx @ eta - 0.5 * dx @ H @ dx)
+                if predicted <= max(rel_tol, noise_tol) * max(abs(err), 1e-300):
+                    break
                 cand = values.retract(layout.to_vector_values(dx))
                 # With the Jacobians at once: most steps are accepted, and then they are needed.
                 new = _assemble(graph, blocks, cand, layout, True)
-                if np.isfinite(new[0]) and new[0] <= err:
+                # Within the cost's own noise (~1e-6 relative: robust reweighting, foot points changing
+                # segment), a step that is not clearly worse is taken, and convergence declared below.
+                if np.isfinite(new[0]) and new[0] <= err + noise_tol * abs(err):
                     accepted = (cand, *new)
                     break
             lam *= 10.0

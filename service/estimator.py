@@ -220,12 +220,13 @@ class Estimator:
         problem.graph = graph
         problem.prior_sigmas.update(data.prior_sigmas)
         system = data.block.system
-        if system.images.n_images > self.config.coarse_images:
-            # Coarse to fine: the first, most nonlinear steps (dt from 0 to its value moves every line
-            # point by millimetres) on every k-th image, then the whole set from there.
-            stride = int(np.ceil(system.images.n_images / self.config.coarse_images))
-            coarse = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
-            values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(data.block, system=coarse)]).values
+        # Stage 1: the first, most nonlinear steps (dt from 0 to its value moves every line point by
+        # millimetres), on every k-th image when there are many. Stage 2: all images, from there, with the
+        # joint-noise covariances set again near the solution (they are held fixed during a solve).
+        stride = max(1, int(np.ceil(system.images.n_images / self.config.coarse_images)))
+        first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
+        values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(data.block, system=first)]).values
+        system.refresh_noise()
         res = levenberg_marquardt_dense(graph, values, [data.block])
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)

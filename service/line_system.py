@@ -67,6 +67,14 @@ class LineSystem:
 
     def __post_init__(self):
         self._s_cache: dict[int, np.ndarray] = {}  # foot-point arc lengths per chunk, from the last evaluation
+        # The joint-noise part of each image's covariance, (d e / d xi_flange, J_q, w2) per chunk, held fixed
+        # between refresh_noise() calls as GTSAM holds a factor's noise model: a covariance that moved with
+        # the state would make the cost differ from the quadratic model LM steps on (seen: rejected steps).
+        self._noise: dict[int, tuple] = {}
+
+    def refresh_noise(self) -> None:
+        """Recompute the joint-noise covariances at the next evaluation's state."""
+        self._noise.clear()
 
     def evaluate(self, st: LineState, jacobians: bool = True) -> LineNormal:
         """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``."""
@@ -82,10 +90,12 @@ class LineSystem:
                                 st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
                                 jacobians=True, s_guess=self._s_cache.get(a))
             self._s_cache[a] = ev.s
-            self._accumulate(imgs, ev, out, jacobians, K)
+            if a not in self._noise:
+                self._noise[a] = (ev.de_pose, ev.J_q, ev.w2)
+            self._accumulate(imgs, ev, self._noise[a], out, jacobians, K)
         return out
 
-    def _accumulate(self, imgs: LineImages, ev, out: LineNormal, jacobians: bool, K: int) -> None:
+    def _accumulate(self, imgs: LineImages, ev, noise: tuple, out: LineNormal, jacobians: bool, K: int) -> None:
         lam = ev.robust_w / self.pixel_sigma**2  # (P,) per-point information
         e = ev.e
         P, M = len(e), imgs.n_images
@@ -95,10 +105,11 @@ class LineSystem:
         if corr:
             # Sums over each image's points in the flange tangent first, then through J_q (6x6 per image):
             # U = de_pose J_q is never formed per point.
-            Jq, JqT = ev.J_q, np.swapaxes(ev.J_q, 1, 2)
-            lD = lam[:, None] * ev.de_pose  # (P, 6)
-            G = np.add.reduceat(lD[:, :, None] * ev.de_pose[:, None, :], starts, axis=0)
-            S = JqT @ G @ Jq + np.eye(6)[None] / (self.joint_sigma**2 * ev.w2[:, None, None])
+            de_pose, Jq, w2 = noise
+            JqT = np.swapaxes(Jq, 1, 2)
+            lD = lam[:, None] * de_pose  # (P, 6)
+            G = np.add.reduceat(lD[:, :, None] * de_pose[:, None, :], starts, axis=0)
+            S = JqT @ G @ Jq + np.eye(6)[None] / (self.joint_sigma**2 * w2[:, None, None])
             Ue = (JqT @ np.add.reduceat(lD * e[:, None], starts, axis=0)[:, :, None])[:, :, 0]  # (M, 6)
             Sinv = np.linalg.inv(S)
             SUe = np.einsum("mij,mj->mi", Sinv, Ue)
