@@ -45,6 +45,7 @@ class ServiceConfig:
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
+    flush_period: float = 0.1  # s: the log is flushed to disk at least this often while messages arrive
 
 
 class EyesyncService:
@@ -69,6 +70,7 @@ class EyesyncService:
         self._arrival_to_estimate_s: list[float] = []
         self._replayed = 0
         self._writer: LogWriter | None = None
+        self._unflushed = 0
         self._session = None
         self._entities: list = []
         self._worker: threading.Thread | None = None
@@ -150,6 +152,7 @@ class EyesyncService:
             if self.estimator.setup is not None and topic != "setup":
                 self._writer.write("setup", self.estimator.setup.raw, t_ns)
         self._writer.write(topic, payload, t_ns)
+        self._unflushed += 1
 
     def _replay_logs(self) -> None:
         if self.cfg.log_dir is None or not self.cfg.log_dir.is_dir():
@@ -165,7 +168,7 @@ class EyesyncService:
 
     def _run(self) -> None:
         pending_camera: list[int] = []  # arrival times of camera messages not yet in an estimate
-        last_update = 0.0
+        last_update = last_flush = 0.0
         if self._replayed:
             self._update(pending_camera)
         while True:
@@ -176,8 +179,13 @@ class EyesyncService:
             if topic is not None:
                 if self._ingest(topic, payload, t_ns) and topic.startswith("camera/"):
                     pending_camera.append(t_ns)
-                if not self._queue.empty():
+                if not self._queue.empty() and time.monotonic() - last_flush < self.cfg.flush_period:
                     continue  # drain what arrived before solving
+            if self._unflushed and time.monotonic() - last_flush >= self.cfg.flush_period:
+                # A kill -9 loses at most the accepted messages of the last flush period.
+                self._writer.flush()
+                self._unflushed = 0
+                last_flush = time.monotonic()
             if self._stop.is_set() and self._queue.empty():
                 break
             if pending_camera and time.monotonic() - last_update >= self.cfg.min_period:
