@@ -1,11 +1,11 @@
 """Batch solve time of board logs, and the solver choice behind it.
 
 Measures, for simulated board logs of 5-40 views (Table-2 robot, 0.5 px):
-reading + validating the log, building the graph, eyesync's Python-driven LM
-(QR steps), the dense marginals, and the whole ``solve_log`` call (the wall time
-of ``eyesync solve`` without interpreter start). On the same graph it also runs
-GTSAM's own ``LevenbergMarquardtOptimizer`` (Cholesky and QR), which NOTES.md
-says is slowed by Values copies with Python factors.
+reading + validating the log, building the graph, the LM solve (GTSAM's, with
+multifrontal QR: ``service.solver.levenberg_marquardt``), the dense marginals,
+and the whole ``solve_log`` call (the wall time of ``eyesync solve`` without
+interpreter start). On the same graph it also runs GTSAM's LM with its
+default Cholesky, which fails on some near-degenerate board problems.
 
     python benchmarks/solve_time.py [--views 5 10 20 40] [--repeats 3] [--json OUT]
 """
@@ -82,7 +82,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         rows = [measure(v, args.repeats, Path(tmp)) for v in args.views]
-    print("| views | solve_log (s) | read+validate | build | eyesync LM | marginals | GTSAM LM Cholesky | GTSAM LM QR |")
+    print("| views | solve_log (s) | read+validate | build | LM (QR, used) | marginals | GTSAM LM Cholesky | GTSAM LM QR again |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         chol = f"{r['gtsam_lm_cholesky_s']:.3f}" + ("" if isinstance(r["gtsam_lm_cholesky_error"], float) else " (failed)")
