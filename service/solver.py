@@ -82,6 +82,11 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     err0 = graph.error(values)
     params = gtsam.LevenbergMarquardtParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
+    # Marquardt's damping (scaled by the Hessian's diagonal): the unknowns span pixels of focal length
+    # to radians; GTSAM's default identity damping stopped early at 5 px noise (1.5x the CRB, against
+    # 1.0x with this), and so did its default lambda ceiling of 1e5.
+    params.setDiagonalDamping(True)
+    params.setlambdaUpperBound(1e10)
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(rel_tol)
     params.setAbsoluteErrorTol(1e-12)
