@@ -8,6 +8,15 @@ derivative is simply ``J(q) qdot``. Why cubic: linear interpolation has an
 error ``a h^2 / 8``; at 250 Hz and 1.6 m/s^2 (0.7 m/s on a 0.3 m radius) that is
 3 um, a 5 us time error; the cubic's is far below (see tests/test_exposure.py).
 
+With noisy joint samples, an interpolant through them has a noise variance
+that changes within each sampling interval (smallest mid-interval). When the
+camera runs at a fixed fraction of the joint rate (50 of 250 Hz) every image
+sits at the same phase, so shifting dt lowers or raises the noise of all
+images at once, and a least-squares fit drifts towards the quietest phase:
+measured +0.055 ms (4 sigma) on 32 laps of line following. ``smooth_joints``
+(a local cubic least-squares fit over +-``half_window`` samples) has an almost
+constant variance across the interval and is what the factors use.
+
 Contract: a camera message stamped ``t`` was exposed at robot time ``t + dt``.
 """
 
@@ -65,6 +74,38 @@ def interpolate_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray)
     return q, qdot, idx, w
 
 
+def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half_window: int = 5,
+                  degree: int = 3):
+    """Joint angles and rates at times ``t`` from a local polynomial least-squares fit.
+
+    The samples ``k - half_window + 1 .. k + half_window`` around each ``t`` (shifted inside the
+    stream at its ends) are fitted by a polynomial of ``degree`` in ``tau = stamp - t``; its value
+    and slope at ``tau = 0`` are the angles and rates. Same shapes and returns as
+    ``interpolate_joints`` (``idx`` and ``w`` then have ``2 half_window`` columns).
+    """
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    K = len(stamps)
+    n = 2 * half_window
+    if K < n:
+        return interpolate_joints(stamps, positions, t)
+    k = np.searchsorted(stamps, t, side="right") - 1
+    if np.any(k < 0) or np.any(t > stamps[-1]):
+        raise EyesyncError("an exposure time lies outside the joint states received")
+    first = np.clip(k - half_window + 1, 0, K - n)
+    idx = first[:, None] + np.arange(n)[None, :]  # (M, n)
+    tau = stamps[idx] - t[:, None]  # (M, n)
+    scale = max(float(np.median(np.diff(stamps))), 1e-6) * half_window
+    x = tau / scale
+    A = np.stack([x**j for j in range(degree + 1)], axis=2)  # (M, n, d+1)
+    # Rows 0 and 1 of (A^T A)^-1 A^T give the value and the slope at tau = 0.
+    P = np.linalg.solve(np.swapaxes(A, 1, 2) @ A, np.swapaxes(A, 1, 2))  # (M, d+1, n)
+    w, wd = P[:, 0, :], P[:, 1, :] / scale
+    Q = positions[idx]  # (M, n, 6)
+    q = np.einsum("mn,mnj->mj", w, Q)
+    qdot = np.einsum("mn,mnj->mj", wd, Q)
+    return q, qdot, idx, w
+
+
 def exposure_flange_poses(robot: Robot, stamps: np.ndarray, positions: np.ndarray, t: np.ndarray,
                           params: tuple[int, ...] = (), c: np.ndarray | None = None):
     """Flange poses at robot times ``t`` (M,) and their derivatives.
@@ -92,7 +133,7 @@ def exposure_flange_poses(robot: Robot, stamps: np.ndarray, positions: np.ndarra
     w2 : ndarray, shape (M,)
         Sum of squared sample weights: the interpolated angles' noise variance over one sample's.
     """
-    q, qdot, _, w = interpolate_joints(stamps, positions, t)
+    q, qdot, _, w = smooth_joints(stamps, positions, t)
     delta = None
     if c is not None and len(params):
         delta = np.zeros(24)

@@ -55,3 +55,19 @@ def test_body_velocity_and_dh_jacobian():
         for m in range(len(t)):
             xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.solve(T[m], Tj[m]))) / eps
             np.testing.assert_allclose(xi, J_c[m, :, j], rtol=1e-4, atol=1e-6)
+
+
+def test_smoothing_fit_accurate_and_phase_independent_noise():
+    from factors.exposure import smooth_joints
+
+    stamps = np.arange(0.0, 2.0, 0.004)
+    t = np.linspace(0.1, 1.9, 400)
+    q, qdot, idx, w = smooth_joints(stamps, _trajectory(stamps), t)
+    assert np.abs(q - _trajectory(t)).max() / (0.4 * 2.0) < 2e-6
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-10)
+    # Noise variance across one sampling interval: nearly flat (a Hermite spline's varies ~2x).
+    phases = 0.5 + np.linspace(0.0, 0.004, 9, endpoint=False)
+    w2_smooth = (smooth_joints(stamps, _trajectory(stamps), phases)[3] ** 2).sum(axis=1)
+    w2_cubic = (interpolate_joints(stamps, _trajectory(stamps), phases)[3] ** 2).sum(axis=1)
+    assert np.ptp(w2_smooth) / w2_smooth.mean() < 0.15
+    assert np.ptp(w2_cubic) / w2_cubic.mean() > 0.3

@@ -31,7 +31,8 @@ def scene():
     poly = np.column_stack([np.linspace(lo[0], hi[0], 60), np.linspace(lo[1], hi[1], 60)])
     poly[:, 1] += 0.02 * np.sin(poly[:, 0] * 10)
     curve = ReferenceCurve.from_polyline(poly)
-    images = LineImages(rays, np.repeat(np.arange(n_img), per), np.array([0.05, 0.08, 0.11, 0.14]),
+    # Stamps off the joint samples: the smoothing window shifts (a jump) when an exposure crosses one.
+    images = LineImages(rays, np.repeat(np.arange(n_img), per), np.array([0.0513, 0.0807, 0.1109, 0.1391]),
                         rng.uniform(5e3, 1.2e4, n_img * per))
     coefs = 1e-3 * np.sin(np.arange(curve.n_coefficients))
     state = LineState(X, 0.012, 0.04, 0.005, np.linspace(-1e-3, 1e-3, len(PARAMS)), coefs)
