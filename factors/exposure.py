@@ -1,12 +1,11 @@
 """The flange pose at an image's exposure, ``stamp + dt``, from the joint states around it.
 
-Interpolation is in joint space, by a cubic Hermite spline through the sampled
-joint angles with finite-difference tangents (Catmull-Rom on the actual
-stamps). Why joint space: the joints are what the controller samples and
+Everything is in joint space: the joints are what the controller samples and
 interpolates, FK is exact on whatever joint path we take, and the time
-derivative is simply ``J(q) qdot``. Why cubic: linear interpolation has an
-error ``a h^2 / 8``; at 250 Hz and 1.6 m/s^2 (0.7 m/s on a 0.3 m radius) that is
-3 um, a 5 us time error; the cubic's is far below (see tests/test_exposure.py).
+derivative is simply ``J(q) qdot``. Linear interpolation would have an error
+``a h^2 / 8``; at 250 Hz and 1.6 m/s^2 (0.7 m/s on a 0.3 m radius) that is 3 um,
+a 5 us time error; the cubic fits below are far more accurate
+(tests/test_exposure.py).
 
 With noisy joint samples, an interpolant through them has a noise variance
 that changes within each sampling interval (smallest mid-interval). When the
