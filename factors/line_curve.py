@@ -134,7 +134,10 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
     if len(p2) < 3:
         raise EyesyncError("too few line points to build a reference curve")
     keys = np.floor(p2 / cell).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    keys -= keys.min(axis=0)
+    # One int64 per cell: np.unique on rows (axis=0) sorts structured data, 25x slower.
+    flat = keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.ravel()
     centers = np.zeros((counts.size, 2))
     np.add.at(centers, inv, p2)
@@ -194,13 +197,15 @@ def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, thre
     v_mean = np.add.reduceat(v, starts) / np.maximum(counts, 1)
     x = (v - v_mean[image]) / 500.0
     A = np.stack([x**k for k in range(degree + 1)], axis=1)  # (P, d+1)
+    powers = np.stack([x**k for k in range(2 * degree + 1)], axis=1)  # (P, 2d+1): N_ij = sum w x^(i+j)
+    ij = np.add.outer(np.arange(degree + 1), np.arange(degree + 1))
     u = points_uv[:, 0]
     w = np.ones(len(u))
     eye = 1e-9 * np.eye(degree + 1)
     for _ in range(iterations):
-        wA = w[:, None] * A
-        N = np.add.reduceat(np.einsum("pi,pj->pij", wA, A), starts, axis=0) + eye
-        b = np.add.reduceat(wA * u[:, None], starts, axis=0)
+        sums = np.add.reduceat(w[:, None] * powers, starts, axis=0)  # (M, 2d+1)
+        N = sums[:, ij] + eye
+        b = np.add.reduceat((w * u)[:, None] * A, starts, axis=0)
         coef = np.linalg.solve(N, b[:, :, None])[:, :, 0]
         r = u - np.einsum("pi,pi->p", A, coef[image])
         w = 1.0 / (1.0 + (r / scale_px) ** 2)
