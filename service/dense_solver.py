@@ -118,7 +118,7 @@ class DenseResult:
 
 def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, blocks: list,
                               max_iterations: int = 50, rel_tol: float = 1e-8, lam0: float = 1e-4,
-                              progress=None, noise_tol: float = 1e-6) -> DenseResult:
+                              progress=None, noise_tol: float = 5e-6) -> DenseResult:
     """Minimize graph error + 0.5 sum of blocks' chi2; returns values, what it took, and the covariance."""
     t0 = time.perf_counter()
     layout = Layout(values)
@@ -138,7 +138,7 @@ def levenberg_marquardt_dense(graph: gtsam.NonlinearFactorGraph, values: gtsam.V
                 cand = values.retract(layout.to_vector_values(dx))
                 # With the Jacobians at once: most steps are accepted, and then they are needed.
                 new = _assemble(graph, blocks, cand, layout, True)
-                # Within the cost's own noise (~1e-6 relative: robust reweighting, foot points changing
+                # Within the cost's own noise (~5e-6 relative over 30k images: foot points changing
                 # segment), a step that is not clearly worse is taken, and convergence declared below.
                 if np.isfinite(new[0]) and new[0] <= err + noise_tol * abs(err):
                     accepted = (cand, *new)

@@ -227,6 +227,7 @@ class Estimator:
         first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
         values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(data.block, system=first)]).values
         system.refresh_noise()
+        system.freeze_weights = True
         res = levenberg_marquardt_dense(graph, values, [data.block])
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)

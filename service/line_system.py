@@ -64,6 +64,9 @@ class LineSystem:
     robust: str = "huber"
     robust_k: float = 3.0
     chunk_images: int = 2000
+    # Hold the robust weights with the noise model (set per solve): reweighting at every evaluation
+    # makes the cost jump by ~1e-5 of itself, which LM cannot tell from a real increase.
+    freeze_weights: bool = False
 
     def __post_init__(self):
         self._s_cache: dict[int, np.ndarray] = {}  # foot-point arc lengths per chunk, from the last evaluation
@@ -91,8 +94,10 @@ class LineSystem:
                                 jacobians=True, s_guess=self._s_cache.get(a))
             self._s_cache[a] = ev.s
             if a not in self._noise:
-                self._noise[a] = (ev.de_pose, ev.J_q, ev.w2)
-            self._accumulate(imgs, ev, self._noise[a], out, jacobians, K)
+                self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, ev.robust_w)
+            if self.freeze_weights:
+                ev.robust_w = self._noise[a][3]
+            self._accumulate(imgs, ev, self._noise[a][:3], out, jacobians, K)
         return out
 
     def _accumulate(self, imgs: LineImages, ev, noise: tuple, out: LineNormal, jacobians: bool, K: int) -> None:
