@@ -23,17 +23,18 @@ from pathlib import Path
 
 from clients.simfiles import write_simulation
 from service.batch import estimator_from_log
+from service.estimator import EstimatorConfig
 from simdata.line import LineScenario, simulate_line
 
 SECONDS_PER_LAP = 1.87  # one 1-m pass at 0.7 m/s with its ramps (measured: 320 laps ~ 599 s)
 
 
-def measure(minutes: float, tmp: Path, seed: int = 7) -> dict:
+def measure(minutes: float, tmp: Path, seed: int = 7, kinematics: str = "dh") -> dict:
     laps = max(1, int(round(minutes * 60 / SECONDS_PER_LAP)))
     sim = simulate_line(LineScenario(seed=seed, laps=laps))
     log = write_simulation(sim, tmp / f"long{minutes:g}.mcap")[0]
     t0 = time.perf_counter()
-    est = estimator_from_log(log)
+    est = estimator_from_log(log, EstimatorConfig(kinematics=kinematics))
     read_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     estimate = est.solve()
@@ -54,12 +55,13 @@ def measure(minutes: float, tmp: Path, seed: int = 7) -> dict:
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, nargs="+", default=[1, 3, 10])
+    p.add_argument("--kinematics", default="dh", choices=["dh", "offsets", "fixed"])
     p.add_argument("--json", default="benchmarks/results/long_log.json")
     args = p.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for m in args.minutes:
-            rows.append(measure(m, Path(tmp)))
+            rows.append(measure(m, Path(tmp), kinematics=args.kinematics))
             r = rows[-1]
             print(f"{m:g} min: {r['joint_states']} joint states, {r['line_detections']} line detections, "
                   f"read {r['read_validate_s']:.1f} s + solve {r['solve_s']:.1f} s = {r['total_s']:.1f} s", flush=True)
