@@ -20,13 +20,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
-import hashlib
 import json
 import math
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -35,6 +33,11 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO / "benchmarks") not in sys.path:
+    sys.path.insert(0, str(REPO / "benchmarks"))
+
+from provenance import git_describe  # noqa: E402 (benchmarks/ is put on the path just above)
+
 OPENCV_METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 METHODS = OPENCV_METHODS + ("eyesync",)
 DEFAULT_GRID = {"robots": ["nominal", "table2"], "mu_a": [0.0, 0.1, 0.5, 1.0],
@@ -424,18 +427,6 @@ def run_all(configs: list[dict], trials: int, jobs: int) -> list[list[dict]]:
     return results
 
 
-def _git_describe() -> str:
-    """HEAD, and a digest of the uncommitted changes to tracked files if there are any."""
-    def git(*cmd: str) -> str:
-        return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=10, check=True).stdout
-
-    try:
-        head, diff = git("rev-parse", "--short", "HEAD").strip(), git("diff", "HEAD")
-    except (OSError, subprocess.SubprocessError):
-        return "git: unknown"
-    return f"git {head}" + (f" + uncommitted changes (diff sha1 {hashlib.sha1(diff.encode()).hexdigest()[:10]})" if diff else "")
-
-
 def metadata(argv: list[str], args: argparse.Namespace, configs: list[dict], runtime_s: float, git: str) -> dict:
     from service.estimator import EstimatorConfig
 
@@ -457,7 +448,7 @@ def main(argv: list[str] | None = None) -> dict:
     if str(REPO) not in sys.path:
         sys.path.insert(0, str(REPO))
     configs = grid(args)
-    git = _git_describe()  # the code the workers import, taken before they start
+    git = git_describe()  # the code the workers import, taken before they start
     t0 = time.perf_counter()
     trial_results = run_all(configs, args.trials, args.jobs)
     records = [aggregate(c, r) for c, r in zip(configs, trial_results)]

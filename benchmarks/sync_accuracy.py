@@ -29,12 +29,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threa
 
 import argparse
 import datetime as dt_module
-import hashlib
 import json
 import math
 import platform
 import shlex
-import subprocess
 import sys
 import tempfile
 import time
@@ -48,6 +46,8 @@ REPO = Path(__file__).resolve().parents[1]
 for _p in (str(REPO), str(REPO / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
+
+from provenance import git_describe  # noqa: E402 (benchmarks/ is put on the path just above)
 
 DEFAULT_JSON = "benchmarks/results/sync_accuracy.json"
 DEFAULT_MARKDOWN = "docs/sync_accuracy.md"
@@ -442,28 +442,11 @@ def run_all(tasks: list[tuple[str, dict, int]], jobs: int) -> list[dict]:
     return results
 
 
-def _git_describe() -> str:
-    def git(*cmd: str) -> str:
-        return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=10, check=True).stdout
-
-    try:
-        head, diff = git("rev-parse", "--short", "HEAD").strip(), git("diff", "HEAD")
-        untracked = git("ls-files", "--others", "--exclude-standard").split()
-    except (OSError, subprocess.SubprocessError):
-        return "git: unknown"
-    out = f"git {head}"
-    if diff:
-        out += f" + uncommitted changes (diff sha1 {hashlib.sha1(diff.encode()).hexdigest()[:10]})"
-    if untracked:
-        out += f" + {len(untracked)} untracked file(s)"
-    return out
-
-
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark; writes the JSON and the markdown report, prints the report, returns the JSON dict."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
-    git = _git_describe()
+    git = git_describe()
     overrides = {k: o for k, _, o in SCENARIOS}
     tasks = [(key, overrides[key], seed) for key in args.scenarios for seed in range(args.seeds)]
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None

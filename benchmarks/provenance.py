@@ -1,0 +1,27 @@
+"""Which code a benchmark figure came from: the commit, and whether the tree differed from it."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def git_describe(repo: Path = REPO) -> str:
+    """``git <sha>`` plus a digest of uncommitted changes and a count of untracked files, if any."""
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", *cmd], cwd=repo, capture_output=True, text=True, timeout=10, check=True).stdout
+
+    try:
+        head, diff = git("rev-parse", "--short", "HEAD").strip(), git("diff", "HEAD")
+        untracked = git("ls-files", "--others", "--exclude-standard").split()
+    except (OSError, subprocess.SubprocessError):
+        return "git: unknown"
+    out = f"git {head}"
+    if diff:
+        out += f" + uncommitted changes (diff sha1 {hashlib.sha1(diff.encode()).hexdigest()[:10]})"
+    if untracked:
+        out += f" + {len(untracked)} untracked file(s)"
+    return out
