@@ -184,3 +184,43 @@ def test_fuzz_malformed_messages_counted_and_estimate_unchanged(tmp_path, board_
                                                     "out_of_range", "too_large", "not_object"}
     clean = solve_log(service.log_path)  # the log holds only what was accepted
     np.testing.assert_allclose(live["T_flange_camera"], clean["T_flange_camera"], atol=1e-9)
+
+
+def test_kill_9_then_restart_loses_nothing_flushed(tmp_path, board_sim):
+    """A service killed with SIGKILL keeps every message it flushed; a restart replays them and goes on."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cmd = [sys.executable, "-m", "clients.cli", "serve", "--robot", "k9", "--listen", endpoint,
+           "--log-dir", str(tmp_path), "--min-period", "0.2"]
+    half = len(board_sim.messages) // 2
+    client = ZenohOptions(connect=[endpoint])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "eyesync serving" in proc.stdout.readline()
+        with zenoh.open(client.config()) as s:
+            time.sleep(0.3)
+            publish(s, "k9", board_sim.messages[:half])
+            assert wait_for(lambda: sum(fetch("k9", "eyesync", client, "status", session=s)["accepted"].values()) == half)
+            time.sleep(0.5)  # past one flush period
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    cfg = ServiceConfig(robot="k9", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, min_period=0.2)
+    with EyesyncService(cfg) as second, zenoh.open(client.config()) as s:
+        assert second._replayed == half  # every accepted message survived the kill
+        time.sleep(0.3)
+        publish(s, "k9", board_sim.messages[half:])
+        n_cam = sum(1 for t, _, _ in board_sim.messages if t == "camera/target")
+        assert wait_for(lambda: second.latest is not None and second.latest["stats"]["target_detections"] == n_cam
+                        and second._queue.empty())
+        time.sleep(0.5)
+        live = second.latest
+    # As without the kill: the whole run solved in batch from the messages themselves.
+    from service.estimator import Estimator
+
+    ref = Estimator()
+    for topic, _, payload in board_sim.messages:
+        ref.add(topic, payload)
+    np.testing.assert_allclose(live["T_flange_camera"], ref.solve()["T_flange_camera"], atol=1e-8)
