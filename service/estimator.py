@@ -196,19 +196,7 @@ class Estimator:
         theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
         setup = self.setup
-        line_spec, line_params = dense_spec, problem.kinematic_params
-        mode = self.config.line_kinematics
-        if mode not in ("contract", "held", "joint"):
-            raise EyesyncError(f"line_kinematics must be contract, held or joint, got {mode!r}")
-        if mode != "joint" and c is not None:
-            # The lines see a fixed robot: "contract" = the Setup's DH with the estimated joint offsets,
-            # the flange pose any client of the contract computes; "held" = every board correction.
-            delta = np.zeros(24)
-            delta[list(problem.kinematic_params)] = c
-            if mode == "contract":
-                delta[[i for i in range(24) if i % 4 != 0]] = 0.0
-            line_spec = dataclasses.replace(dense_spec, robot=dense_spec.robot.with_dh_corrections(delta))
-            line_params, c = (), None
+        line_spec, line_params, c = line_robot(dense_spec, problem.kinematic_params, c, self.config.line_kinematics)
         data = build_line_data(line_spec, line_params, self.lines, joints, theta,
                                values.atPose3(X_KEY).matrix(), c, setup.line_plane_normal, setup.line_plane_offset,
                                self.config.line, self.config.robust, self.config.robust_k, dt0, bool(moving))
@@ -219,16 +207,7 @@ class Estimator:
             values.insert(key, v)
         problem.graph = graph
         problem.prior_sigmas.update(data.prior_sigmas)
-        system = data.block.system
-        # Stage 1: the first, most nonlinear steps (dt from 0 to its value moves every line point by
-        # millimetres), on every k-th image when there are many. Stage 2: all images, from there, with the
-        # joint-noise covariances set again near the solution (they are held fixed during a solve).
-        stride = max(1, int(np.ceil(system.images.n_images / self.config.coarse_images)))
-        first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
-        values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(data.block, system=first)]).values
-        system.refresh_noise()
-        system.freeze_weights = True
-        res = levenberg_marquardt_dense(graph, values, [data.block])
+        res = solve_two_stage(graph, values, data.block, self.config.coarse_images)
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         weak = []
@@ -241,6 +220,39 @@ class Estimator:
                  "line_reference_length_m": data.block.system.curve.length}
         return problem, res.values, res.marginals, res.info, stats
 
+
+def line_robot(spec: ProblemSpec, params: tuple[int, ...], c: np.ndarray | None, mode: str):
+    """The spec, DH-correction indices and corrections the line images are seen with.
+
+    ``mode`` (``EstimatorConfig.line_kinematics``): "contract" = the Setup's DH with the estimated joint
+    offsets (the flange pose any client of the contract computes), "held" = every board correction,
+    both fixed; "joint" = the corrections stay variables of the line residuals too.
+    """
+    if mode not in ("contract", "held", "joint"):
+        raise EyesyncError(f"line_kinematics must be contract, held or joint, got {mode!r}")
+    if mode == "joint" or c is None:
+        return spec, params, c
+    delta = np.zeros(24)
+    delta[list(params)] = c
+    if mode == "contract":
+        delta[[i for i in range(24) if i % 4 != 0]] = 0.0  # keep the theta_offset entries only
+    return dataclasses.replace(spec, robot=spec.robot.with_dh_corrections(delta)), (), None
+
+
+def solve_two_stage(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, block, coarse_images: int):
+    """Stage 1: the first, most nonlinear steps (dt from 0 to its value moves every line point by
+    millimetres), on every k-th image when there are more than ``coarse_images``. Stage 2: all images
+    from there, with the joint-noise covariances and robust weights set again near the solution and
+    held fixed (a solve sees a fixed noise model, as GTSAM factors do)."""
+    system = block.system
+    stride = max(1, int(np.ceil(system.images.n_images / coarse_images)))
+    first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
+    values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(block, system=first)]).values
+    system.refresh_noise()
+    system.freeze_weights = True
+    return levenberg_marquardt_dense(graph, values, [block])
+
+
 def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> list[np.ndarray]:
     """Corner residuals (N_i, 2) px of each view at ``values``, without robust weights."""
     theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
@@ -249,12 +261,10 @@ def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gt
                            spec.camera.skew)[0].reshape(-1, 2) for i, v in enumerate(views)]
 
 
-def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float:
+def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float | None:
     """RMS corner reprojection error (px, per corner) over all views (None without views)."""
     if not views:
         return None
-    r = np.concatenate(reprojection_residuals(spec, views, values)) if views else np.zeros((0, 2))
+    r = np.concatenate(reprojection_residuals(spec, views, values))
     return float(np.sqrt((r**2).sum() / max(len(r), 1)))
 
-
-__all__ = ["Estimator", "EstimatorConfig", "OFFSETS_KEY"]
