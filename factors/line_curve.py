@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import splev, splprep
+from scipy.interpolate import make_lsq_spline, splev, splprep
 from scipy.spatial import cKDTree
 
 from factors.errors import EyesyncError
@@ -65,8 +65,12 @@ class ReferenceCurve:
     seg_tangent: np.ndarray  # (M - 1, 2) unit tangent of each segment
 
     @classmethod
-    def from_polyline(cls, xy: np.ndarray, knot_spacing: float = 0.02, step: float = 5e-4) -> "ReferenceCurve":
-        """Resample a polyline (K, 2) every ``step`` m and set up a spline of ``knot_spacing`` m."""
+    def from_polyline(cls, xy: np.ndarray, knot_spacing: float = 0.02, step: float = 5e-4,
+                      n_coefficients: int | None = None) -> "ReferenceCurve":
+        """Resample a polyline (K, 2) every ``step`` m and set up a spline of ``knot_spacing`` m.
+
+        ``n_coefficients`` keeps a given spline size (a rebuilt reference keeps its variables' shape).
+        """
         xy = np.asarray(xy, dtype=float)
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         keep = np.concatenate([[True], seg > 1e-9])
@@ -80,7 +84,7 @@ class ReferenceCurve:
         t /= np.linalg.norm(t, axis=1, keepdims=True)
         n = np.column_stack([-t[:, 1], t[:, 0]])
         # Cubic B-spline over [0, L]: coefficients at knots -1 .. L/spacing + 1.
-        n_coef = int(np.ceil(s[-1] / knot_spacing)) + 3
+        n_coef = n_coefficients or int(np.ceil(s[-1] / knot_spacing)) + 3
         seg = np.diff(dense, axis=0)
         seg_t = seg / np.linalg.norm(seg, axis=1, keepdims=True)
         return cls(dense, s, t, n, knot_spacing, n_coef, cKDTree(dense), seg_t)
@@ -88,6 +92,11 @@ class ReferenceCurve:
     @property
     def length(self) -> float:
         return float(self.s[-1])
+
+    def offset_polyline(self, coefs: np.ndarray) -> np.ndarray:
+        """The modelled curve ``r(s) + n(s) w(s)`` at the reference's vertices, (M, 2)."""
+        idx, B, _ = self.basis(self.s)
+        return self.xy + self.normal * np.sum(B * coefs[idx], axis=1)[:, None]
 
     def foot(self, p2: np.ndarray, s_guess: np.ndarray | None = None):
         """Foot points of in-plane points ``p2`` (N, 2) on the reference.
@@ -124,7 +133,7 @@ class ReferenceCurve:
 
 
 def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int = 1,
-                             smoothing: float = 1e-3) -> np.ndarray:
+                             smoothing: float = 1e-3, knot_m: float = 0.1) -> np.ndarray:
     """A polyline (K, 2) through a cloud of points on one open, smooth curve.
 
     Points are averaged on a grid of ``cell`` m, the cells chained by nearest
@@ -162,15 +171,26 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
     poly = centers[chain]
     if len(poly) < 4:
         raise EyesyncError("line points do not form a curve")
-    # A smoothing spline through the chain: a moving average left 1-cm kinks that the
-    # 2-cm offset spline cannot follow (0.1 mm residuals); this is smooth at every scale.
+    # A least-squares cubic spline through the chain with knots every ``knot_m`` (10 cm: 0.0035 px left
+    # in a noise-free test; 5 cm 0.011, 20 cm 0.013): smooth at every scale
+    # the 2-cm offset spline cannot follow. (A moving average left 1-cm kinks, 0.1 mm of residual; a
+    # smoothing spline kept cell-scale wiggles, 0.026 px and 11 us of dt in a noise-free test.)
     u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
     keep = np.concatenate([[True], np.diff(u) > 1e-9])
     poly, u = poly[keep], u[keep]
-    tck, _ = splprep([poly[:, 0], poly[:, 1]], u=u, s=len(poly) * smoothing**2, k=3)
-    uu = np.linspace(u[0], u[-1], max(int(u[-1] / 0.002), 10))
-    x, y = splev(uu, tck)
-    return np.column_stack([x, y])
+    n_int = max(1, int(round(u[-1] / knot_m)))
+    inner = np.linspace(u[0], u[-1], n_int + 1)[1:-1]
+    t = np.concatenate([[u[0]] * 4, inner, [u[-1]] * 4])
+    try:
+        sx, sy = make_lsq_spline(u, poly[:, 0], t, k=3), make_lsq_spline(u, poly[:, 1], t, k=3)
+    except (ValueError, np.linalg.LinAlgError):
+        tck, _ = splprep([poly[:, 0], poly[:, 1]], u=u, s=len(poly) * smoothing**2, k=3)
+        sx = sy = None
+    uu = np.linspace(u[0], u[-1], max(int(u[-1] / 2.5e-4), 10))
+    if sx is None:
+        x, y = splev(uu, tck)
+        return np.column_stack([x, y])
+    return np.column_stack([sx(uu), sy(uu)])
 
 
 def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, threshold_px: float,

@@ -17,7 +17,8 @@ import numpy as np
 from factors.board_factor import board_residual
 from factors.errors import EyesyncError
 from service.estimate import make_estimate
-from service.graph import (DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
+from factors.line_curve import ReferenceCurve
+from service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
                            ProblemSpec, build_board_problem, flange_key)
 from service.joint_buffer import JointBuffer
 from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
@@ -241,15 +242,21 @@ def line_robot(spec: ProblemSpec, params: tuple[int, ...], c: np.ndarray | None,
 
 def solve_two_stage(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, block, coarse_images: int):
     """Stage 1: the first, most nonlinear steps (dt from 0 to its value moves every line point by
-    millimetres), on every k-th image when there are more than ``coarse_images``. Stage 2: all images
-    from there, with the joint-noise covariances and robust weights set again near the solution and
-    held fixed (a solve sees a fixed noise model, as GTSAM factors do)."""
+    millimetres), on every k-th image when there are more than ``coarse_images``. Then the line's reference
+    curve is rebuilt from the curve found (the first reference, from a rough reconstruction, deviates at
+    scales the offset spline cannot follow: 0.026 px of residual and 11 us of dt in a noise-free test, none
+    with the true curve as reference). Stage 2: all images from there, with the joint-noise covariances and
+    robust weights set again and held fixed (a solve sees a fixed noise model, as GTSAM factors do)."""
     system = block.system
     stride = max(1, int(np.ceil(system.images.n_images / coarse_images)))
     first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))
     values = levenberg_marquardt_dense(graph, values, [dataclasses.replace(block, system=first)]).values
-    system.refresh_noise()
-    system.freeze_weights = True
+    curve = system.curve
+    rebuilt = ReferenceCurve.from_polyline(curve.offset_polyline(values.atVector(COEF_KEY)), curve.knot_spacing,
+                                           n_coefficients=curve.n_coefficients)
+    values = gtsam.Values(values)
+    values.update(COEF_KEY, np.zeros(curve.n_coefficients))
+    block.system = dataclasses.replace(system, curve=rebuilt, freeze_weights=True)
     return levenberg_marquardt_dense(graph, values, [block])
 
 
