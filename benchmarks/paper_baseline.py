@@ -381,7 +381,7 @@ def step_test_motion(problem: PaperProblem, dt: float, dz: float, da: float) -> 
     T = problem.camera_poses(stamps, dt, da)
     T_next = problem.camera_poses(stamps + problem.Ts, dt, da)
     R0, c0 = T[0, :3, :3], T[0, :3, 3]
-    rows, rhs, zs = [], [], []
+    rows, zs = [], []
     point_y = None
     for k, im in enumerate(images):
         s_base = sensed_offsets(problem, T[k], im.rays)  # (M, 3)

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from factors.initialisation import HAND_EYE_METHODS, board_pose_pnp, hand_eye_opencv
-from factors.kinematics import Robot
 from service.batch import estimator_from_log
 
 
@@ -126,4 +125,4 @@ def plot_summary(estimator, estimate: dict, rows: list, path: Path) -> Path:
     return path
 
 
-__all__ = ["run_board_demo", "opencv_baselines", "hand_eye_errors", "Robot"]
+__all__ = ["run_board_demo", "run_sync_demo", "opencv_baselines", "hand_eye_errors"]

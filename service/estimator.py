@@ -153,7 +153,9 @@ class Estimator:
         views, skipped, moving = self.board_views()
         notes = {k: v for k, v in skipped.items() if v}
         joints = (self.joints.stamps, self.joints.positions)
-        if moving:
+        if moving or self.lines:
+            # The dense normal equations (lines) and the moving views need the joint-sigma floor: information
+            # 1e12+ beside priors of 1e2 breaks their Cholesky factorizations.
             spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma),
                                        dt_prior_sigma=self.config.line.dt_prior_sigma)
         problem = build_board_problem(spec, views, moving, joints)
@@ -161,7 +163,7 @@ class Estimator:
         values, info = levenberg_marquardt(problem.graph, problem.values) if solvable else (problem.values, None)
         stats_extra: dict = {"views_moving": len(moving)}
         if self.lines:
-            problem, values, cov, info, more = self._solve_with_lines(spec, views, moving, values)
+            problem, values, cov, info, more = self._solve_with_lines(spec, problem, moving, values)
             stats_extra.update(more)
         else:
             cov = marginals(problem.graph, values)
@@ -185,14 +187,14 @@ class Estimator:
         stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
         return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
 
-    def _solve_with_lines(self, spec: ProblemSpec, views: list[BoardView], moving: list[MovingView],
-                          board_values: gtsam.Values):
-        """Board solution first (it fixes X and the intrinsics), then everything jointly with the lines."""
-        # Joint sigma floored for the dense normal equations (information 1e12+ beside 1e2 breaks Cholesky).
-        dense_spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma))
+    def _solve_with_lines(self, spec: ProblemSpec, problem, moving: list[MovingView], board_values: gtsam.Values):
+        """Board solution first (it fixes X and the intrinsics), then everything jointly with the lines.
+
+        ``spec`` carries the joint-sigma floor already; ``problem`` is the board problem it was solved with.
+        """
+        dense_spec = spec
         joints = (self.joints.stamps, self.joints.positions)
         dt0 = float(board_values.atVector(DT_KEY)[0]) if board_values.exists(DT_KEY) else 0.0
-        problem = build_board_problem(dense_spec, views, moving, joints, dt0)
         values = gtsam.Values(board_values)
         theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None

@@ -1,7 +1,6 @@
 """The live service on real Zenoh sessions over loopback (multicast scouting off)."""
 
 import json
-import os
 import signal
 import socket
 import subprocess
