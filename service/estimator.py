@@ -24,6 +24,7 @@ from service.joint_buffer import JointBuffer
 from service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               parse)
 from service.dense_solver import levenberg_marquardt_dense
+from service.incremental import LineAnchor
 from service.line_problem import LineConfig, build_line_data
 from service.solver import levenberg_marquardt, marginals
 
@@ -69,6 +70,7 @@ class Estimator:
         self._target_seqs: set[int] = set()
         self._line_seqs: set[int] = set()
         self.last_solution = None  # (spec, views, values) of the last solve(), for plots and diagnostics
+        self.last_line_anchor = None  # the last solve's line linearization, for the live service's updates
 
     # -- intake ---------------------------------------------------------------------------------
 
@@ -150,6 +152,7 @@ class Estimator:
     def solve(self) -> dict:
         """Batch solve of everything received so far; the contract's Estimate."""
         spec = self.spec()
+        self.last_line_anchor = None
         views, skipped, moving = self.board_views()
         notes = {k: v for k, v in skipped.items() if v}
         joints = (self.joints.stamps, self.joints.positions)
@@ -211,6 +214,9 @@ class Estimator:
         problem.graph = graph
         problem.prior_sigmas.update(data.prior_sigmas)
         res = solve_two_stage(graph, values, data.block, self.config.coarse_images)
+        self.last_line_anchor = LineAnchor.from_solution(data.block, res.values, res.marginals, theta,
+                                                         spec.camera.skew,
+                                                         max(self.config.line.outlier_px, 8 * spec.pixel_sigma))
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         weak = []

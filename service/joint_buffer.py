@@ -7,6 +7,7 @@ sorted by stamp, drops duplicates (same ``seq``) and counts gaps in ``seq``.
 from __future__ import annotations
 
 import bisect
+import collections
 
 import numpy as np
 
@@ -86,3 +87,87 @@ class JointBuffer:
         s = (t - stamps[i]) / h if h > 0 else 0.0
         rate = (pos[i + 1] - pos[i]) / h if h > 0 else np.zeros(6)
         return pos[i] + s * (pos[i + 1] - pos[i]), rate
+
+
+class JointWindow:
+    """The most recent ``capacity`` joint states as sorted numpy arrays (the live service's bounded buffer).
+
+    Appends are O(1) while states arrive in stamp order (a late one marks the window for one sort).
+    When full, the older half is dropped: memory stays bounded however long the service runs.
+    """
+
+    def __init__(self, capacity: int = 60_000):
+        self.capacity = capacity
+        self._t = np.empty(capacity)
+        self._q = np.empty((capacity, 6))
+        self._n = 0
+        self._sorted = True
+        self.dropped_old = 0  # states pushed out of the window
+
+    def __len__(self) -> int:
+        return self._n
+
+    def add(self, stamp: float, position: np.ndarray) -> None:
+        if self._n == self.capacity:
+            keep = self.capacity // 2
+            self._sort()
+            self._t[:keep] = self._t[self._n - keep:self._n]
+            self._q[:keep] = self._q[self._n - keep:self._n]
+            self.dropped_old += self._n - keep
+            self._n = keep
+        if self._n and stamp < self._t[self._n - 1]:
+            self._sorted = False
+        self._t[self._n] = stamp
+        self._q[self._n] = position
+        self._n += 1
+
+    def _sort(self) -> None:
+        if not self._sorted:
+            order = np.argsort(self._t[:self._n], kind="stable")
+            self._t[:self._n] = self._t[:self._n][order]
+            self._q[:self._n] = self._q[:self._n][order]
+            self._sorted = True
+
+    @property
+    def last_stamp(self) -> float:
+        self._sort()
+        return float(self._t[self._n - 1]) if self._n else -np.inf
+
+    @property
+    def first_stamp(self) -> float:
+        self._sort()
+        return float(self._t[0]) if self._n else np.inf
+
+    def around(self, t0: float, t1: float, margin: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted states (copies) covering ``[t0, t1]`` plus ``margin`` samples either side."""
+        self._sort()
+        t = self._t[:self._n]
+        a, b = np.searchsorted(t, t0), np.searchsorted(t, t1, side="right")
+        a, b = max(a - margin, 0), min(b + margin, self._n)
+        return t[a:b].copy(), self._q[a:b].copy()
+
+
+class SeqWindow:
+    """Duplicate detection over the last ``size`` sequence numbers of one topic, in bounded memory.
+
+    A ``seq`` more than ``size`` below the largest seen cannot be checked: it is refused as ``stale``.
+    """
+
+    def __init__(self, size: int = 100_000):
+        self.size = size
+        self._seen: set[int] = set()
+        self._order: collections.deque[int] = collections.deque()
+        self._max = -1
+
+    def check(self, seq: int) -> str | None:
+        """``None`` for a new seq (remembered), else the reason: ``"duplicate"`` or ``"stale"``."""
+        if seq in self._seen:
+            return "duplicate"
+        if seq <= self._max - self.size:
+            return "stale"
+        self._max = max(self._max, seq)
+        self._seen.add(seq)
+        self._order.append(seq)
+        if len(self._order) > self.size:
+            self._seen.discard(self._order.popleft())
+        return None

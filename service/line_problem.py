@@ -121,32 +121,12 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     skipped = len(detections) - len(dets)
     if len(dets) < 3:
         raise EyesyncError(f"only {len(dets)} line detections lie inside the joint states (+-{W * 1e3:.0f} ms)")
-    counts = np.array([len(d.points) for d in dets])
-    pix = np.concatenate([d.points for d in dets])
-    image = np.repeat(np.arange(len(dets)), counts)
-    # Gross outliers (a reflection, a second edge) are dropped before anything: they would
-    # bend the reference curve. Smaller ones are left to the per-point robust kernel.
-    bad = image_outliers(pix, image, len(dets), max(config.outlier_px, 8 * spec.pixel_sigma))
-    pix, image = pix[~bad], image[~bad]
-    xy = undistort(theta, spec.camera.skew, pix)
-    rays = np.column_stack([xy, np.ones(len(xy))])
-    stamps = np.array([d.stamp for d in dets])
     plane = PlaneFrame.from_plane(plane_normal, plane_offset)
-
     # First reconstruction (dt0, dz = da = 0) to place the reference curve and the pixel weights.
-    T_bf = exposure_flange_poses(spec.robot, stamps_j, joints[1], stamps + dt0, params, c)[0]
-    T_cam = T_bf @ X
-    R, cc = T_cam[image, :3, :3], T_cam[image, :3, 3]
-    p = reconstruct(R, cc, rays, plane, 0.0)
-    p2 = plane.to_2d(p)
-    curve = ReferenceCurve.from_polyline(order_points_along_curve(p2), config.knot_spacing)
-    _, _, _, nrm = curve.foot(p2)
-    depth = np.einsum("pi,pi->p", p - cc, R[:, :, 2])
-    row_dir = plane.to_2d(cc + R[:, :, 0]) - plane.to_2d(cc)  # +u direction, in the plane
-    row_dir /= np.maximum(np.linalg.norm(row_dir, axis=1, keepdims=True), 1e-12)
-    cos = np.abs(np.einsum("pi,pi->p", row_dir, nrm))
-    k_px = theta[0] / depth / np.maximum(cos, 0.2)
-    images = LineImages(rays, image, stamps, k_px)
+    pts = _line_points(dets, spec.robot, params, c, joints, X, dt0, theta, spec.camera.skew, plane,
+                       max(config.outlier_px, 8 * spec.pixel_sigma))
+    curve = ReferenceCurve.from_polyline(order_points_along_curve(plane.to_2d(pts.p)), config.knot_spacing)
+    images = LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, plane, curve, pts))
     system = LineSystem(images, joints, spec.robot, params, plane, curve, spec.pixel_sigma, spec.joint_sigma,
                         robust, robust_k)
 
@@ -161,8 +141,63 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     priors.add(gtsam.PriorFactorVector(COEF_KEY, np.zeros(K), gtsam.noiseModel.Isotropic.Sigma(K, config.offset_prior_sigma)))
     if K > 2:
         priors.add(_linear_prior(COEF_KEY, _second_difference(K), config.smoothness_sigma))
-    log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pix),
+    log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pts.rays),
              curve.length, K)
     return LineData(LineBlock(system, c is not None), priors, initial,
-                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(bad.sum()),
-                    int(np.sum(np.abs(rays[:, 0] * depth) > config.lateral_offset)))
+                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
+                    int(np.sum(np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset)))
+
+
+@dataclass
+class _Points:
+    """Line points of some images reconstructed on the nominal plane (dz = da = 0)."""
+
+    rays: np.ndarray  # (P, 3) undistorted rays [x, y, 1], camera frame
+    image: np.ndarray  # (P,) image index of each point
+    stamps: np.ndarray  # (M,) camera stamps (s)
+    p: np.ndarray  # (P, 3) base frame, on the plane
+    R: np.ndarray  # (P, 3, 3) camera orientation of each point's image
+    cc: np.ndarray  # (P, 3) camera centre
+    depth: np.ndarray  # (P,) m along the optical axis
+    bad: np.ndarray  # (P0,) gross outliers dropped, over the points as received
+
+
+def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndarray, dt: float, theta: np.ndarray,
+                 skew: float, plane: PlaneFrame, outlier_px: float) -> _Points:
+    counts = np.array([len(d.points) for d in dets])
+    pix = np.concatenate([d.points for d in dets])
+    image = np.repeat(np.arange(len(dets)), counts)
+    # Gross outliers (a reflection, a second edge) are dropped before anything: they would
+    # bend the reference curve. Smaller ones are left to the per-point robust kernel.
+    bad = image_outliers(pix, image, len(dets), outlier_px)
+    pix, image = pix[~bad], image[~bad]
+    xy = undistort(theta, skew, pix)
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    stamps = np.array([d.stamp for d in dets])
+    T_cam = exposure_flange_poses(robot, joints[0], joints[1], stamps + dt, params, c)[0] @ X
+    R, cc = T_cam[image, :3, :3], T_cam[image, :3, 3]
+    p = reconstruct(R, cc, rays, plane, 0.0)
+    depth = np.einsum("pi,pi->p", p - cc, R[:, :, 2])
+    return _Points(rays, image, stamps, p, R, cc, depth, bad)
+
+
+def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: _Points) -> np.ndarray:
+    """(P,) px per metre across the curve at each point: the fixed scale of its residual."""
+    _, _, _, nrm = curve.foot(plane.to_2d(pts.p))
+    row_dir = plane.to_2d(pts.cc + pts.R[:, :, 0]) - plane.to_2d(pts.cc)  # +u direction, in the plane
+    row_dir /= np.maximum(np.linalg.norm(row_dir, axis=1, keepdims=True), 1e-12)
+    cos = np.abs(np.einsum("pi,pi->p", row_dir, nrm))
+    return theta[0] / pts.depth / np.maximum(cos, 0.2)
+
+
+def line_images_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray, dt: float, c: np.ndarray | None,
+                   theta: np.ndarray, skew: float, outlier_px: float) -> tuple[LineImages, np.ndarray]:
+    """More images for an existing ``system`` (its curve, plane, robot): ``(images, foot arc lengths (P,))``.
+
+    Used by the live service to fold in new frames at a solved state. The arc lengths tell the caller
+    which points fall outside the reference curve (they wait for the next batch solve).
+    """
+    pts = _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
+                       outlier_px)
+    s = system.curve.foot(system.plane.to_2d(pts.p))[0]
+    return LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, system.plane, system.curve, pts)), s

@@ -1,21 +1,26 @@
 """``eyesync serve``: the long-running service beside one robot.
 
-Zenoh callbacks only enqueue the raw payload (they must return at once: GTSAM
-and numpy hold the GIL while solving, shared/NOTES.md); one worker thread
-validates each message through the same ``Estimator.add`` the batch solve
-uses, appends the accepted ones to the MCAP log, and re-estimates when camera
-data arrived, at most every ``min_period`` s. The latest Estimate is published
-on ``estimate`` and answers ``get`` there; ``status`` answers with counts,
-rejections and latencies. On start, the logs already in ``log_dir`` are
-replayed, so a restarted service resumes where it stopped.
+Three parts, so that no solve ever holds up ingest (docs/service.md):
 
-This version re-solves the whole problem (warm data, cold start) on each
-update; see docs/service.md for what is still to come (iSAM2, summarizing old
-data).
+- **Zenoh callbacks** only enqueue the raw payload: they must return at once.
+- **The worker thread** validates each message at the boundary (``service.messages.parse``, duplicates
+  by ``seq``), counts rejections by reason, appends the accepted ones to the MCAP log (rotating files),
+  keeps a bounded window of joint states, and folds each line frame into the live estimate once the
+  joint states after its exposure have arrived (bounded wait): one linearization per frame at the last
+  batch solution (``service.incremental``). It publishes the Estimate after each update (rate-limited)
+  and answers ``get`` on ``estimate`` and ``status``.
+- **The batch solve** runs in a child process (``service.relinearizer``) over every accepted message:
+  it is the periodic relinearization, and its answer replaces the live one whenever it arrives. Board
+  views enter the estimate this way (a handful of standing-still views; each needs its own flange pose).
+
+On start, the logs already in ``log_dir`` are replayed, so a restarted service resumes where it stopped.
+On SIGINT/SIGTERM (``stop()``): ingest stops, the queue is drained, a final batch solve of everything
+gives the last Estimate (equal to ``eyesync solve`` of the logs), the log is closed, then the session.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import queue
@@ -28,11 +33,18 @@ import numpy as np
 import zenoh
 
 from factors.errors import EyesyncError
-from service.estimator import Estimator, EstimatorConfig
+from service.estimator import EstimatorConfig
+from service.incremental import IncrementalLine
+from service.joint_buffer import JointWindow, SeqWindow
 from service.log import LogWriter, read_log
+from service.messages import JointState, LineDetection, MessageError, RejectionCounter, Setup, parse
+from service.relinearizer import Relinearizer, Solved
 from service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key
 
 log = logging.getLogger(__name__)
+
+# Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
+_JOINTS_AFTER = 6
 
 
 @dataclass
@@ -41,11 +53,24 @@ class ServiceConfig:
     prefix: str = DEFAULT_PREFIX
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     log_dir: Path | None = None
-    min_period: float = 1.0  # s between estimate updates
+    min_period: float = 0.0  # s between published estimates (0: after every update)
+    relinearize_period: float = 1.0  # s between the starts of two batch solves (when new data came)
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
     flush_period: float = 0.1  # s: the log is flushed to disk at least this often while messages arrive
+    joint_window: int = 120_000  # joint states kept for placing frames (2 min at 1 kHz)
+    max_frame_wait: float = 1.0  # s a line frame waits for the joint states after its exposure
+    rotate_bytes: int = 256 * 2**20  # a new log file after this many payload bytes
+    rotate_seconds: float = 3600.0  # or after this long
+    final_solve_timeout: float = 600.0  # s that stop() waits for the last batch solve
+
+
+@dataclass
+class _Frame:
+    det: LineDetection
+    index: int  # position in the stream forwarded to the batch solver
+    arrival_ns: int
 
 
 class EyesyncService:
@@ -56,31 +81,55 @@ class EyesyncService:
         for part in cfg.prefix.split("/"):
             check_id("key prefix segment", part)
         self.cfg = cfg
-        self.estimator = Estimator(cfg.estimator)
+        self.rejections = RejectionCounter()
+        self.setup: Setup | None = None
+        self._seqs = {t: SeqWindow() for t in INPUT_TOPICS if t != "setup"}
+        self._joints = JointWindow(cfg.joint_window)
         self._queue: queue.Queue = queue.Queue(cfg.queue_size)
         self._stop = threading.Event()
+        self._lock = threading.Lock()  # guards _latest* and the counters read by the status queryable
         self._latest: dict | None = None
         self._latest_json: bytes | None = None
         self._last_error: str | None = None
-        self._lock = threading.Lock()  # guards _latest* and the counters read by the status queryable
         self._received = {t: 0 for t in INPUT_TOPICS}
         self._accepted = {t: 0 for t in INPUT_TOPICS}
         self._dropped = 0
-        self._update_s: list[float] = []
-        self._arrival_to_estimate_s: list[float] = []
         self._replayed = 0
+        self._frame_update_s: collections.deque = collections.deque(maxlen=20_000)
+        self._publish_s: collections.deque = collections.deque(maxlen=20_000)
+        self._arrival_to_estimate_s: collections.deque = collections.deque(maxlen=20_000)
+        self._batch_s: collections.deque = collections.deque(maxlen=1000)
+        self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
+        # Live state
+        self._batch: Solved | None = None  # the last batch solve's answer
+        self._live: IncrementalLine | None = None
+        self._since_batch: list[_Frame] = []  # line frames forwarded after the last batch snapshot
+        self._waiting: collections.deque[_Frame] = collections.deque()  # frames waiting for joint states
+        # Arrival times of camera messages not yet in a published estimate: those the next batch solve
+        # brings (index in the forwarded stream, ns), and line frames already folded in live (ns).
+        self._batch_pending: list[tuple[int, int]] = []
+        self._live_pending: list[int] = []
+        self._live_seen = 0  # line frames the current live state has processed (used or waiting for a batch)
+        self._outbox: list[tuple[str, bytes]] = []  # accepted messages not yet sent to the batch solver
+        self._dirty = False  # a published estimate is due
+        self._batch_new_data = False  # camera data since the last batch request
+        self._relin: Relinearizer | None = None
+        # Log
         self._writer: LogWriter | None = None
+        self._log_bytes = 0
+        self._log_opened = 0.0
         self._unflushed = 0
+        self.log_path: Path | None = None
         self._session = None
         self._entities: list = []
         self._worker: threading.Thread | None = None
-        self.log_path: Path | None = None
 
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> "EyesyncService":
+        self._relin = Relinearizer(self.cfg.estimator)
         self._replay_logs()
-        if self.cfg.setup is not None and self.estimator.setup is None:
+        if self.cfg.setup is not None and self.setup is None:
             self._ingest("setup", json.dumps(self.cfg.setup).encode(), time.time_ns())
         self._session = zenoh.open(self.cfg.zenoh.config())
         s, p, r = self._session, self.cfg.prefix, self.cfg.robot
@@ -97,20 +146,28 @@ class EyesyncService:
         return self
 
     def stop(self) -> None:
-        """Stop ingest, finish the queue, flush and close the log, close the session."""
+        """Stop ingest, finish the queue and a last batch solve, close the log and the session."""
         if self._stop.is_set():
             return
         self._stop.set()
         for e in self._entities:
+            if e is self._publisher:
+                continue
             try:
                 e.undeclare()
             except zenoh.ZError:
                 pass
-        self._entities.clear()
         if self._worker is not None:
             self._worker.join()
         if self._writer is not None:
             self._writer.close()
+        if self._relin is not None:
+            self._relin.close()
+        try:
+            self._publisher.undeclare()
+        except (zenoh.ZError, AttributeError):
+            pass
+        self._entities.clear()
         if self._session is not None:
             self._session.close()
 
@@ -131,27 +188,62 @@ class EyesyncService:
                     self._dropped += 1
         return on_sample
 
+    def _validate(self, topic: str, payload: bytes):
+        msg = parse(topic, payload)
+        if isinstance(msg, Setup):
+            if self.setup is not None and msg.raw != self.setup.raw:
+                raise MessageError("setup_conflict", "setup: a different Setup arrived after the first; kept the first")
+            self.setup = msg  # the same Setup again (a bridge that reconnected) is harmless
+        else:
+            reason = self._seqs[topic].check(msg.seq)
+            if reason is not None:
+                raise MessageError(reason, f"{topic}: seq {msg.seq} {'received twice' if reason == 'duplicate' else 'older than the duplicate window'}")
+        return msg
+
     def _ingest(self, topic: str, payload: bytes, t_ns: int, log_it: bool = True) -> bool:
+        """Validate, log, and hand one message to the live state and the batch solver."""
         self._received[topic] += 1
-        if not self.estimator.add(topic, payload):
+        try:
+            msg = self._validate(topic, payload)
+        except MessageError as err:
+            self.rejections.add(topic, err)
             return False
         self._accepted[topic] += 1
         if log_it:
             self._log(topic, payload, t_ns)
+        index = self._relin.forwarded + len(self._outbox)
+        self._outbox.append((topic, payload))
+        if isinstance(msg, JointState):
+            self._joints.add(msg.stamp, msg.position)
+        elif topic.startswith("camera/"):
+            self._batch_new_data = True
+            if isinstance(msg, LineDetection):
+                frame = _Frame(msg, index, t_ns)
+                self._since_batch.append(frame)
+                self._waiting.append(frame)
+            else:
+                self._batch_pending.append((index, t_ns))
         return True
 
     def _log(self, topic: str, payload: bytes, t_ns: int) -> None:
         if self.cfg.log_dir is None:
             return
+        if self._writer is not None and (self._log_bytes >= self.cfg.rotate_bytes
+                                         or time.monotonic() - self._log_opened >= self.cfg.rotate_seconds):
+            self._writer.close()
+            self._writer = None
         if self._writer is None:
             self.cfg.log_dir.mkdir(parents=True, exist_ok=True)
-            n = len(list(self.cfg.log_dir.glob(f"{self.cfg.robot}-*.mcap")))
+            existing = sorted(self.cfg.log_dir.glob(f"{self.cfg.robot}-*.mcap"))
+            n = int(existing[-1].stem.rsplit("-", 1)[1]) + 1 if existing else 0
             self.log_path = self.cfg.log_dir / f"{self.cfg.robot}-{n:04d}.mcap"
             self._writer = LogWriter(self.log_path)
+            self._log_bytes, self._log_opened = 0, time.monotonic()
             # Each file stands alone: it starts with the Setup in force.
-            if self.estimator.setup is not None and topic != "setup":
-                self._writer.write("setup", self.estimator.setup.raw, t_ns)
+            if self.setup is not None and topic != "setup":
+                self._writer.write("setup", self.setup.raw, t_ns)
         self._writer.write(topic, payload, t_ns)
+        self._log_bytes += len(payload)
         self._unflushed += 1
 
     def _replay_logs(self) -> None:
@@ -159,61 +251,181 @@ class EyesyncService:
             return
         for path in sorted(self.cfg.log_dir.glob(f"{self.cfg.robot}-*.mcap")):
             for rec in read_log(path):
+                if rec.topic == "setup" and self.setup is not None and rec.data == self.setup.raw:
+                    continue  # each file repeats the Setup
                 if self._ingest(rec.topic, rec.data, rec.log_time_ns, log_it=False):
                     self._replayed += 1
+            self._forward()
+        self._waiting.clear()  # replayed messages enter through the first batch solve
+        self._batch_pending.clear()
+        self._batch_new_data = self._replayed > 0
         if self._replayed:
             log.info("replayed %d messages from %s", self._replayed, self.cfg.log_dir)
+
+    def _forward(self) -> None:
+        self._relin.feed(self._outbox)
+        self._outbox = []
 
     # -- estimation --------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        pending_camera: list[int] = []  # arrival times of camera messages not yet in an estimate
-        last_update = last_flush = 0.0
-        if self._replayed:
-            self._update(pending_camera)
+        last_flush = last_publish = 0.0
+        last_request = -np.inf
         while True:
+            stopping = self._stop.is_set()
+            deadline = time.monotonic() + 0.005
             try:
-                topic, payload, t_ns = self._queue.get(timeout=0.05)
+                item = self._queue.get(timeout=0.01)
+                while item is not None:
+                    self._ingest(*item)
+                    item = self._queue.get_nowait() if time.monotonic() < deadline else None
             except queue.Empty:
-                topic = None
-            if topic is not None:
-                if self._ingest(topic, payload, t_ns) and topic.startswith("camera/"):
-                    pending_camera.append(t_ns)
-                if not self._queue.empty() and time.monotonic() - last_flush < self.cfg.flush_period:
-                    continue  # drain what arrived before solving
-            if self._unflushed and time.monotonic() - last_flush >= self.cfg.flush_period:
+                pass
+            self._forward()
+            self._fold_ready_frames()
+            got = self._relin.poll()
+            if got is not None:
+                self._take_batch(got)
+            now = time.monotonic()
+            if (self._batch_new_data and not self._relin.busy and self.setup is not None
+                    and now - last_request >= self.cfg.relinearize_period):
+                self._relin.request()
+                self._batch_new_data, last_request = False, now
+            if self._dirty and now - last_publish >= self.cfg.min_period:
+                self._publish()
+                last_publish = now
+            if self._unflushed and now - last_flush >= self.cfg.flush_period:
                 # A kill -9 loses at most the accepted messages of the last flush period.
                 self._writer.flush()
                 self._unflushed = 0
-                last_flush = time.monotonic()
-            if self._stop.is_set() and self._queue.empty():
+                last_flush = now
+            if stopping and self._queue.empty():
                 break
-            if pending_camera and time.monotonic() - last_update >= self.cfg.min_period:
-                self._update(pending_camera)
-                last_update = time.monotonic()
-        if pending_camera:
-            self._update(pending_camera)
+        self._finish()
+
+    def _finish(self) -> None:
+        """The last batch solve of everything: the final Estimate equals ``eyesync solve`` of the log."""
+        self._forward()
         if self._writer is not None:
             self._writer.flush()
+        if self.setup is None:
+            return
+        t_end = time.monotonic() + self.cfg.final_solve_timeout
+        if self._relin.busy:
+            got = self._relin.wait(self.cfg.final_solve_timeout)
+            if got is not None:
+                self._take_batch(got)
+        if self._batch is None or self._batch.n_messages < self._relin.forwarded:
+            self._relin.request()
+            got = self._relin.wait(max(t_end - time.monotonic(), 0.0))
+            if got is None:
+                log.warning("the final batch solve did not finish in %.0f s", self.cfg.final_solve_timeout)
+            else:
+                self._take_batch(got)
+        if self._dirty:
+            self._publish()
 
-    def _update(self, pending: list[int]) -> None:
+    def _fold_ready_frames(self) -> None:
+        """Fold the line frames whose joint states have arrived into the live estimate."""
+        if not self._waiting:
+            return
+        dt = self._live.anchor.state.dt if self._live is not None else 0.0
+        last = self._joints.last_stamp
+        step = 1e-3  # s, conservative guess of the joint sampling step when the window is short
+        if len(self._joints) > 10:
+            t, _ = self._joints.around(last, last, margin=10)
+            step = float(np.median(np.diff(t))) if len(t) > 2 else step
+        ready, now_ns = [], time.time_ns()
+        while self._waiting:
+            f = self._waiting[0]
+            if f.det.stamp + dt + _JOINTS_AFTER * step <= last:
+                ready.append(self._waiting.popleft())
+            elif (now_ns - f.arrival_ns) * 1e-9 > self.cfg.max_frame_wait:
+                self._waiting.popleft()  # the batch solve places it if its joint states come late
+                self._frames["not_placed"] += 1
+                self._batch_pending.append((f.index, f.arrival_ns))
+            else:
+                break
+        if not ready:
+            return
+        if self._live is None:  # no line solution yet to fold them into: the next batch solve takes them
+            self._batch_pending.extend((f.index, f.arrival_ns) for f in ready)
+            return
         t0 = time.perf_counter()
         try:
-            estimate = self.estimator.solve()
+            fold = self._fold(ready)
         except EyesyncError as err:
             with self._lock:
-                self._last_error = str(err)
-            pending.clear()
+                self._last_error = f"live update: {err}"
+            self._batch_pending.extend((f.index, f.arrival_ns) for f in ready)
             return
-        payload = json.dumps(estimate).encode()
+        dt_s = time.perf_counter() - t0
+        self._frame_update_s.extend([dt_s / len(ready)] * len(ready))
+        self._frames["folded"] += fold.used
+        self._frames["waiting_for_batch"] += fold.waiting
+        self._live_seen += len(ready)
+        self._live_pending.extend(f.arrival_ns for f in ready)
+        self._dirty = True
+
+    def _fold(self, frames: list[_Frame]):
+        a = self._live.anchor
+        t = np.array([f.det.stamp for f in frames]) + a.state.dt
+        joints = self._joints.around(float(t.min()), float(t.max()), margin=12)
+        if len(joints[0]) < 12 or joints[0][0] > t.min() or joints[0][-1] < t.max():
+            raise EyesyncError("joint states around a line frame fell out of the window")
+        return self._live.fold([f.det for f in frames], joints)
+
+    def _take_batch(self, got: Solved) -> None:
+        self._batch_s.append(got.seconds)
+        if got.error is not None:
+            with self._lock:
+                self._last_error = got.error
+            return
+        self._batch = got
+        self._since_batch = [f for f in self._since_batch if f.index >= got.n_messages]
+        self._live = IncrementalLine(got.anchor) if got.anchor is not None else None
+        self._live_seen = 0
+        # The frames after the snapshot that were already placed are linearized again at the new anchor.
+        waiting = {f.index for f in self._waiting}
+        redo = [f for f in self._since_batch if f.index not in waiting]
+        if self._live is not None and redo:
+            try:
+                self._fold(redo)
+                self._live_seen = len(redo)
+            except EyesyncError as err:
+                with self._lock:
+                    self._last_error = f"live update: {err}"
+        self._dirty = True
+
+    def _publish(self) -> None:
+        if self._batch is None:
+            return
+        t0 = time.perf_counter()
+        est = self._batch.estimate
+        if self._live is not None:
+            est = self._live.estimate(est)
+        stats = dict(est.get("stats", {}))
+        # Counts of what this estimate includes: the batch solve's, plus the line frames folded in since.
+        stats["line_detections"] = stats.get("line_detections", 0) + self._live_seen
+        stats["live"] = {"frames_folded_since_batch": self._live.frames if self._live else 0,
+                         "batch_messages": self._batch.n_messages, "batch_seconds": round(self._batch.seconds, 3)}
+        est = dict(est, stats=stats)
+        payload = json.dumps(est).encode()
         now = time.time_ns()
         with self._lock:
-            self._latest, self._latest_json, self._last_error = estimate, payload, None
-            self._update_s.append(time.perf_counter() - t0)
-            self._arrival_to_estimate_s.extend((now - t) * 1e-9 for t in pending)
-        pending.clear()
-        if not self._stop.is_set():
-            self._publisher.put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+            self._latest, self._latest_json, self._last_error = est, payload, None
+            for t in self._live_pending:
+                self._arrival_to_estimate_s.append((now - t) * 1e-9)
+            keep = []
+            for index, t in self._batch_pending:
+                if index < self._batch.n_messages:
+                    self._arrival_to_estimate_s.append((now - t) * 1e-9)
+                else:
+                    keep.append((index, t))
+        self._live_pending, self._batch_pending = [], keep
+        self._dirty = False
+        self._publisher.put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._publish_s.append(time.perf_counter() - t0)
 
     # -- answers -----------------------------------------------------------------------------------
 
@@ -225,21 +437,24 @@ class EyesyncService:
     def status(self) -> dict:
         with self._lock:
             latest = self._latest
-            upd, lat = np.array(self._update_s), np.array(self._arrival_to_estimate_s)
             return {
                 "robot": self.cfg.robot,
                 "received": dict(self._received),
                 "accepted": dict(self._accepted),
-                "rejected": self.estimator.rejections.as_dict(),
+                "rejected": self.rejections.as_dict(),
                 "dropped_queue_full": self._dropped,
                 "queue_depth": self._queue.qsize(),
                 "replayed_from_logs": self._replayed,
-                "updates": len(upd),
-                "update_s": _percentiles(upd),
-                "arrival_to_estimate_s": _percentiles(lat),
+                "frames": dict(self._frames, waiting_for_joints=len(self._waiting)),
+                "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
+                "frame_update_s": _percentiles(np.array(self._frame_update_s)),
+                "publish_s": _percentiles(np.array(self._publish_s)),
+                "batch_solve_s": _percentiles(np.array(self._batch_s)),
+                "arrival_to_estimate_s": _percentiles(np.array(self._arrival_to_estimate_s)),
                 "last_error": self._last_error,
                 "not_yet_determined": (latest or {}).get("stats", {}).get("undetermined", {}),
                 "log": str(self.log_path) if self.log_path else None,
+                "batch_solver_pid": self._relin.pid if self._relin else None,
             }
 
     def _on_estimate_query(self, query) -> None:

@@ -1,0 +1,151 @@
+"""The batch solve in its own process: the live service's periodic relinearization.
+
+GTSAM and numpy hold the GIL for a whole solve (shared/NOTES.md: Zenoh callbacks waited 642 ms), and a
+batch solve of minutes of data takes seconds; in a process of its own it neither blocks ingest nor
+shares a core with it. The child keeps an ``Estimator`` fed with every accepted message (the same
+``Estimator.add`` as the batch command) and, when asked, solves everything it has and sends back the
+Estimate with the line linearization the live updates start from (``service/incremental.py``).
+
+Protocol over one ``multiprocessing`` pipe: the parent sends ``("data", [(topic, payload), ...])`` and
+``("solve", None)``; the child answers
+``("solved", n, estimate, anchor, seconds)`` or ``("failed", n, reason, seconds)``. The child exits when
+the pipe closes, so it dies with its parent even after a ``kill -9``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from dataclasses import dataclass
+
+from factors.errors import EyesyncError
+from service.estimator import Estimator, EstimatorConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Solved:
+    n_messages: int  # forwarded messages included
+    estimate: dict | None
+    anchor: object | None  # service.incremental.LineAnchor or None
+    seconds: float
+    error: str | None = None
+
+
+def _child(conn: Connection) -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    kind, config = conn.recv()
+    estimator = Estimator(config)
+    received = 0
+    while True:
+        try:
+            kind, body = conn.recv()
+        except (EOFError, OSError):
+            return
+        if kind == "data":
+            for topic, payload in body:
+                estimator.add(topic, payload)
+            received += len(body)
+        elif kind == "solve":  # the pipe is ordered: every message forwarded before the request is in
+            t0 = time.perf_counter()
+            try:
+                est = estimator.solve()
+                conn.send(("solved", received, est, estimator.last_line_anchor, time.perf_counter() - t0))
+            except EyesyncError as err:
+                conn.send(("failed", received, str(err), time.perf_counter() - t0))
+            except Exception as err:  # noqa: BLE001 - a solver bug must not end the service; it is reported
+                log.exception("batch solve failed")
+                conn.send(("failed", received, f"internal error in the batch solve: {err!r}", time.perf_counter() - t0))
+        elif kind == "stop":
+            return
+
+
+class Relinearizer:
+    """Handle on the solver process. ``feed`` messages, ``request`` a solve, ``poll`` for its answer."""
+
+    def __init__(self, config: EstimatorConfig):
+        # A fresh interpreter on ``python -m`` (not multiprocessing's spawn, which imports the parent's
+        # __main__ again and so runs any unguarded script twice), talking over a socket pair.
+        mine, theirs = socket.socketpair()
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        self._proc = subprocess.Popen([sys.executable, "-m", "service.relinearizer", str(theirs.fileno())],
+                                      pass_fds=(theirs.fileno(),), env=env)
+        theirs.close()
+        self._sock = mine
+        self._conn = Connection(os.dup(mine.fileno()))
+        # Sends go through a thread of their own: while the child solves it reads nothing, the socket
+        # fills, and a send from the worker would block it; the worker must stay free to read the answer
+        # (a blocked send on each side was a deadlock).
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_loop, name="eyesync-batch-feed", daemon=True)
+        self._sender.start()
+        self._outbox.put(("config", config))
+        self.forwarded = 0
+        self.busy = False  # a solve was requested and has not answered yet
+        self.requested_n = 0
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outbox.get()
+            if item is None:
+                return
+            try:
+                self._conn.send(item)
+            except OSError:
+                return  # the child is gone; poll() reports nothing more
+
+    def feed(self, messages: list[tuple[str, bytes]]) -> None:
+        if messages:
+            self._outbox.put(("data", messages))
+            self.forwarded += len(messages)
+
+    def request(self) -> None:
+        """Ask for a solve of everything forwarded so far (one at a time)."""
+        if not self.busy:
+            self._outbox.put(("solve", None))
+            self.busy, self.requested_n = True, self.forwarded
+
+    def poll(self, timeout: float = 0.0) -> Solved | None:
+        if not self.busy or not self._conn.poll(timeout):
+            return None
+        try:
+            msg = self._conn.recv()
+        except (EOFError, OSError):
+            self.busy = False
+            return Solved(self.forwarded, None, None, 0.0, error="the batch solver process ended")
+        self.busy = False
+        if msg[0] == "solved":
+            return Solved(msg[1], msg[2], msg[3], msg[4])
+        return Solved(msg[1], None, None, msg[3], error=msg[2])
+
+    def wait(self, timeout: float) -> Solved | None:
+        """Block until the pending solve answers (``None`` after ``timeout`` s)."""
+        return self.poll(timeout)
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def close(self) -> None:
+        self._outbox.put(("stop", None))
+        self._outbox.put(None)
+        self._sender.join(timeout=5)
+        self._conn.close()
+        self._sock.close()
+        try:
+            self._proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+
+if __name__ == "__main__":
+    _child(Connection(int(sys.argv[1])))

@@ -1,0 +1,68 @@
+"""Live updates between batch solves: frames folded into the last batch solution agree with a new batch solve."""
+
+import json
+
+import numpy as np
+import pytest
+
+from service.estimator import Estimator
+from service.incremental import IncrementalLine
+from service.joint_buffer import JointWindow, SeqWindow
+from service.messages import parse
+from simdata.line import LineScenario, simulate_line
+
+
+@pytest.fixture(scope="module")
+def two_lap_log():
+    # Two laps: the second lap's frames revisit the line the first batch solve reconstructed.
+    return simulate_line(LineScenario(seed=4, line_length=0.6, laps=2, n_board_views=8)).messages
+
+
+def _estimator(messages):
+    est = Estimator()
+    for topic, _, payload in messages:
+        est.add(topic, json.dumps(payload).encode())
+    return est
+
+
+def test_folded_frames_match_the_batch_solve_within_a_tenth_sigma(two_lap_log):
+    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
+    cut = lines[int(len(lines) * 0.75)]
+    anchor_est = _estimator(two_lap_log[:cut])
+    first = anchor_est.solve()
+    live = IncrementalLine(anchor_est.last_line_anchor)
+    full = _estimator(two_lap_log)
+    joints = (full.joints.stamps, full.joints.positions)
+    used = 0
+    for topic, _, payload in two_lap_log[cut:]:
+        if topic == "camera/line":
+            used += live.fold([parse(topic, json.dumps(payload).encode())], joints).used
+    assert used > 0.5 * (len(lines) - lines.index(cut))  # most of the last quarter lies on the known line
+    got, batch = live.estimate(first), full.solve()
+    moved = False
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        sigma = batch[name]["sigma"]
+        assert abs(got[name]["value"] - batch[name]["value"]) < 0.1 * sigma, name
+        assert got[name]["sigma"] == pytest.approx(sigma, rel=0.05), name
+        moved |= abs(got[name]["value"] - first[name]["value"]) > 0.02 * sigma
+    assert moved  # the frames did change the estimate: the check above is not the anchor compared with itself
+    dX = np.array(got["T_flange_camera"])[:3, 3] - np.array(batch["T_flange_camera"])[:3, 3]
+    assert np.all(np.abs(dX) < 0.1 * np.array(batch["hand_eye_sigma"]["trans"]) + 1e-6)
+
+
+def test_joint_window_stays_bounded_and_sorted():
+    w = JointWindow(capacity=100)
+    for k in range(1000):
+        w.add(k * 1e-3, np.full(6, k))
+    w.add(0.9955, np.zeros(6))  # late, out of order
+    assert len(w) <= 100 and w.dropped_old > 0
+    t, q = w.around(0.99, 0.996, margin=0)
+    assert np.all(np.diff(t) >= 0) and 0.9955 in t
+
+
+def test_seq_window_finds_duplicates_in_bounded_memory():
+    s = SeqWindow(size=10)
+    assert [s.check(i) for i in range(20)] == [None] * 20
+    assert s.check(19) == "duplicate"
+    assert s.check(5) == "stale"
+    assert len(s._seen) == 10
