@@ -114,7 +114,8 @@ def _cmd_serve(args) -> int:
             raise EyesyncError(f"cannot read config {args.config}: {err}") from None
         setup = setup.get("setup", setup)
     cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
-                        log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup)
+                        log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup,
+                        relinearize_period=args.relinearize_period, rotate_bytes=int(args.rotate_mb * 2**20))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -205,7 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh_args(sv)
     sv.add_argument("--config", help="JSON file with a Setup (or {\"setup\": ...}) used until one arrives")
     sv.add_argument("--log-dir", help="folder for the MCAP logs (replayed on restart)")
-    sv.add_argument("--min-period", type=float, default=1.0, help="seconds between estimate updates")
+    sv.add_argument("--min-period", type=float, default=0.0,
+                    help="seconds between published estimates (default 0: after every update)")
+    sv.add_argument("--relinearize-period", type=float, default=1.0,
+                    help="seconds between the starts of two background batch solves")
+    sv.add_argument("--rotate-mb", type=float, default=256.0, help="start a new log file after this many MB")
     sv.set_defaults(func=_cmd_serve)
 
     qy = sub.add_parser("query", help="print the current estimate of a running service")

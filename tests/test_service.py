@@ -223,3 +223,49 @@ def test_kill_9_then_restart_loses_nothing_flushed(tmp_path, board_sim):
     for topic, _, payload in board_sim.messages:
         ref.add(topic, payload)
     np.testing.assert_allclose(live["T_flange_camera"], ref.solve()["T_flange_camera"], atol=1e-8)
+
+
+def _paced(session_factory, robot, messages, speed):
+    """Publish ``messages`` at ``speed`` x their log-time pace; a new publisher session for each half."""
+    t0 = messages[0][1] * 1e-9
+    half = len(messages) // 2
+    for part in (messages[:half], messages[half:]):  # the publisher restarts mid-run
+        with session_factory() as s:
+            pubs = {}
+            wall0 = time.time() - (part[0][1] * 1e-9 - t0) / speed
+            for topic, lt, payload in part:
+                d = wall0 + (lt * 1e-9 - t0) / speed - time.time()
+                if d > 0:
+                    time.sleep(d)
+                if topic not in pubs:
+                    pubs[topic] = s.declare_publisher(key("eyesync", robot, topic),
+                                                      congestion_control=zenoh.CongestionControl.BLOCK)
+                pubs[topic].put(json.dumps(payload).encode())
+            time.sleep(0.3)
+
+
+def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
+    from simdata.line import LineScenario, simulate_line
+
+    messages = simulate_line(LineScenario(seed=6, line_length=0.5, laps=8, n_board_views=6)).messages
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohOptions(connect=[endpoint])
+    cfg = ServiceConfig(robot="ln", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, relinearize_period=0.2)
+    live_seen = []
+    with EyesyncService(cfg) as service:
+        with zenoh.open(client.config()) as s:
+            s.declare_subscriber(key("eyesync", "ln", "estimate"),
+                                 lambda smp: live_seen.append(json.loads(smp.payload.to_bytes())["stats"]["live"]))
+            time.sleep(0.3)
+            _paced(lambda: zenoh.open(client.config()), "ln", messages, speed=3.0)
+            assert wait_for(lambda: service.status()["queue_depth"] == 0)
+            status = fetch("ln", "eyesync", client, "status", session=s)
+    final = service.latest
+    assert status["frames"]["folded"] > 50, status["frames"]  # the later laps revisit the line the batch solves reconstructed
+    assert any(x["frames_folded_since_batch"] > 0 for x in live_seen)  # published between batch solves
+    assert status["frame_update_s"]["n"] >= status["frames"]["folded"]
+    assert status["accepted"]["camera/line"] == sum(t == "camera/line" for t, _, _ in messages)
+    assert status["rejected"]["total"] == 0 and status["dropped_queue_full"] == 0
+    batch = solve_log(service.log_path)
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        assert final[name]["value"] == pytest.approx(batch[name]["value"], rel=1e-9, abs=1e-12), name
