@@ -165,7 +165,16 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
         dist, idx = tree.query(cur, k=k)
         nxt = [j for d, j in zip(np.atleast_1d(dist), np.atleast_1d(idx)) if not visited[j] and d < 10 * cell]
         if not nxt:
-            break
+            # A gap: the line was seen in pieces (the test motion in one place, the following starting
+            # in another). Cells the chain passed by are covered; the nearest piece left is joined on,
+            # across the gap by a straight segment that no data constrains (the offsets' priors do).
+            near = tree.query_ball_point(centers[chain], r=2.5 * cell)
+            visited[np.concatenate([np.asarray(n, dtype=int) for n in near])] = True
+            left = np.flatnonzero(~visited)
+            if len(left) == 0:
+                break
+            j = int(left[np.argmin(np.linalg.norm(centers[left] - cur, axis=1))])
+            nxt = [j]
         visited[nxt[0]] = True
         chain.append(nxt[0])
     poly = centers[chain]

@@ -225,16 +225,18 @@ def test_kill_9_then_restart_loses_nothing_flushed(tmp_path, board_sim):
     np.testing.assert_allclose(live["T_flange_camera"], ref.solve()["T_flange_camera"], atol=1e-8)
 
 
-def _paced(session_factory, robot, messages, speed):
-    """Publish ``messages`` at ``speed`` x their log-time pace; a new publisher session for each half."""
-    t0 = messages[0][1] * 1e-9
+def _paced(session_factory, robot, messages, speed, between=lambda: None):
+    """Publish ``messages`` at ``speed`` x their log-time pace; a new publisher session for each half,
+    ``between()`` called in the pause between them."""
     half = len(messages) // 2
-    for part in (messages[:half], messages[half:]):  # the publisher restarts mid-run
+    for i, part in enumerate((messages[:half], messages[half:])):  # the publisher restarts mid-run
+        if i == 1:
+            between()
         with session_factory() as s:
             pubs = {}
-            wall0 = time.time() - (part[0][1] * 1e-9 - t0) / speed
+            wall0 = time.time() - (part[0][1] - messages[0][1]) * 1e-9 / speed
             for topic, lt, payload in part:
-                d = wall0 + (lt * 1e-9 - t0) / speed - time.time()
+                d = wall0 + (lt - messages[0][1]) * 1e-9 / speed - time.time()
                 if d > 0:
                     time.sleep(d)
                 if topic not in pubs:
@@ -257,7 +259,12 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
             s.declare_subscriber(key("eyesync", "ln", "estimate"),
                                  lambda smp: live_seen.append(json.loads(smp.payload.to_bytes())["stats"]["live"]))
             time.sleep(0.3)
-            _paced(lambda: zenoh.open(client.config()), "ln", messages, speed=3.0)
+            # Between the halves the robot pauses until a batch solve has the first half (a loaded machine
+            # may solve slower than 3x real time): the second half's laps then revisit a known line.
+            half = len(messages) // 2
+            _paced(lambda: zenoh.open(client.config()), "ln", messages, speed=3.0,
+                   between=lambda: wait_for(lambda: (service.latest or {}).get("stats", {}).get("live", {})
+                                            .get("batch_messages", 0) >= half, timeout=60))
             assert wait_for(lambda: service.status()["queue_depth"] == 0)
             status = fetch("ln", "eyesync", client, "status", session=s)
     final = service.latest
