@@ -25,6 +25,7 @@ from service.messages import (JointState, LineDetection, MessageError, Rejection
                               parse)
 from service.dense_solver import levenberg_marquardt_dense
 from service.incremental import LineAnchor
+from service.line_summary import LineSummary, summarize_images
 from service.line_problem import LineConfig, build_line_data
 from service.solver import levenberg_marquardt, marginals
 
@@ -53,6 +54,10 @@ class EstimatorConfig:
     # correction of the board calibration; "joint" = the lines re-estimate the corrections too.
     line_kinematics: str = "contract"
     coarse_images: int = 2000  # more line images than this: solve on a subsample first
+    # Bounded memory for the live service: beyond this many line frames the oldest fifth is summarized into
+    # one factor on the calibration variables and dropped with its joint states (service/line_summary.py).
+    # None (the batch command): keep everything.
+    max_line_frames: int | None = None
     min_joint_sigma: float = 1e-5  # rad, floor when lines join (encoder resolution; keeps Cholesky sound)
     line: LineConfig = dataclasses.field(default_factory=LineConfig)
 
@@ -71,6 +76,7 @@ class Estimator:
         self._line_seqs: set[int] = set()
         self.last_solution = None  # (spec, views, values) of the last solve(), for plots and diagnostics
         self.last_line_anchor = None  # the last solve's line linearization, for the live service's updates
+        self.summaries: list[LineSummary] = []  # old line frames, summarized (max_line_frames)
 
     # -- intake ---------------------------------------------------------------------------------
 
@@ -175,7 +181,8 @@ class Estimator:
         stats = {
             "joint_states": len(self.joints),
             "target_detections": len(self.targets),
-            "line_detections": len(self.lines),
+            "line_detections": len(self.lines) + sum(x.frames for x in self.summaries),
+            "line_frames_summarized": sum(x.frames for x in self.summaries),
             "factors": problem.graph.size(),
             "rms_reprojection_px": rms,
             "views_used": len(views),
@@ -209,6 +216,8 @@ class Estimator:
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(problem.graph)
         graph.push_back(data.priors)
+        for summary in self.summaries:
+            graph.add(summary.factor())
         for key, v in data.initial.items():
             values.insert(key, v)
         problem.graph = graph
@@ -219,15 +228,38 @@ class Estimator:
                                                          max(self.config.line.outlier_px, 8 * spec.pixel_sigma))
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
+        if self.config.max_line_frames is not None and len(self.lines) > self.config.max_line_frames:
+            self._summarize_oldest(data.block, res.values, data.lateral_per_image)
         weak = []
-        if data.lateral_points < self.config.line.min_lateral_points:
+        lateral = data.lateral_points + sum(x.lateral_points for x in self.summaries)
+        if lateral < self.config.line.min_lateral_points:
             weak = ["scale_error"] + ([] if moving else ["time_offset"])
         stats = {"line_detections_used": data.used, "line_detections_skipped": data.skipped,
-                 "line_points_off_centre": data.lateral_points, "weakly_excited": weak,
+                 "line_points_off_centre": lateral, "weakly_excited": weak,
                  "line_points_outliers": data.outliers,
                  "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
                  "line_reference_length_m": data.block.system.curve.length}
         return problem, res.values, res.marginals, res.info, stats
+
+
+    def _summarize_oldest(self, block, values: gtsam.Values, lateral_per_image: np.ndarray) -> None:
+        """Summarize the oldest line frames (down to 80 % of ``max_line_frames``) and forget them."""
+        lines = sorted(self.lines, key=lambda d: d.stamp)
+        n_keep = int(0.8 * self.config.max_line_frames)
+        t_cut = lines[len(lines) - n_keep - 1].stamp
+        idx = np.flatnonzero(block.system.images.stamps <= t_cut)
+        if len(idx):
+            self.summaries.append(summarize_images(block, values, idx, self.config.line.offset_prior_sigma,
+                                                   int(lateral_per_image[idx].sum())))
+        self.lines = lines[len(lines) - n_keep:]
+        self._line_seqs = {d.seq for d in self.lines}
+        # Joint states: those the kept frames may need (dt up to its prior's 2 sigma), and those of board views.
+        t = self.joints.stamps
+        keep = t >= t_cut - 2 * self.config.line.dt_prior_sigma - 0.1
+        for det in self.targets:
+            keep |= np.abs(t - det.stamp) <= self.config.static_window + 2 * self.config.line.dt_prior_sigma
+        self.joints.prune(keep)
+        log.info("summarized %d old line frames; keeping %d", len(idx), len(self.lines))
 
 
 def line_robot(spec: ProblemSpec, params: tuple[int, ...], c: np.ndarray | None, mode: str):

@@ -44,6 +44,16 @@ class JointBuffer:
         self._cache = None
         return True
 
+    def prune(self, keep: np.ndarray) -> int:
+        """Drop the states where ``keep`` (M,) bool is False (their seqs are forgotten too). Returns the count."""
+        keep = np.asarray(keep, bool)
+        self._stamps = [t for t, k in zip(self._stamps, keep) if k]
+        self._positions = [q for q, k in zip(self._positions, keep) if k]
+        self._seqs = [n for n, k in zip(self._seqs, keep) if k]
+        self._seen = set(self._seqs)
+        self._cache = None
+        return int((~keep).sum())
+
     def _arrays(self):
         if self._cache is None:
             self._cache = (np.asarray(self._stamps), np.asarray(self._positions).reshape(-1, 6))

@@ -88,7 +88,11 @@ class LineData:
     used: int
     skipped: int
     outliers: int  # points dropped as gross outliers of their image
-    lateral_points: int  # line points seen more than ``LineConfig.lateral_offset`` from the image centre column
+    lateral_per_image: np.ndarray  # (M,) points seen more than ``LineConfig.lateral_offset`` from the centre column
+
+    @property
+    def lateral_points(self) -> int:
+        return int(self.lateral_per_image.sum())
 
 
 def _second_difference(n: int) -> np.ndarray:
@@ -145,7 +149,8 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
              curve.length, K)
     return LineData(LineBlock(system, c is not None), priors, initial,
                     {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
-                    int(np.sum(np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset)))
+                    np.bincount(pts.image, np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset,
+                                minlength=len(dets)).astype(int))
 
 
 @dataclass

@@ -21,6 +21,7 @@ gives the last Estimate (equal to ``eyesync solve`` of the logs), the log is clo
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import queue
@@ -64,6 +65,10 @@ class ServiceConfig:
     rotate_bytes: int = 256 * 2**20  # a new log file after this many payload bytes
     rotate_seconds: float = 3600.0  # or after this long
     final_solve_timeout: float = 600.0  # s that stop() waits for the last batch solve
+    # Line frames the batch solver keeps (5 min at 50 Hz); older ones are summarized into one factor on the
+    # calibration (service/line_summary.py), so its memory and solve time stay bounded. Runs with fewer
+    # line frames give exactly the batch command's answer; longer ones are within ~1 sigma of it.
+    batch_line_frames: int | None = 15_000
 
 
 @dataclass
@@ -109,7 +114,6 @@ class EyesyncService:
         # brings (index in the forwarded stream, ns), and line frames already folded in live (ns).
         self._batch_pending: list[tuple[int, int]] = []
         self._live_pending: list[int] = []
-        self._live_seen = 0  # line frames the current live state has processed (used or waiting for a batch)
         self._outbox: list[tuple[str, bytes]] = []  # accepted messages not yet sent to the batch solver
         self._dirty = False  # a published estimate is due
         self._batch_new_data = False  # camera data since the last batch request
@@ -127,7 +131,7 @@ class EyesyncService:
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> "EyesyncService":
-        self._relin = Relinearizer(self.cfg.estimator)
+        self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames))
         self._replay_logs()
         if self.cfg.setup is not None and self.setup is None:
             self._ingest("setup", json.dumps(self.cfg.setup).encode(), time.time_ns())
@@ -363,7 +367,6 @@ class EyesyncService:
         self._frame_update_s.extend([dt_s / len(ready)] * len(ready))
         self._frames["folded"] += fold.used
         self._frames["waiting_for_batch"] += fold.waiting
-        self._live_seen += len(ready)
         self._live_pending.extend(f.arrival_ns for f in ready)
         self._dirty = True
 
@@ -384,14 +387,12 @@ class EyesyncService:
         self._batch = got
         self._since_batch = [f for f in self._since_batch if f.index >= got.n_messages]
         self._live = IncrementalLine(got.anchor) if got.anchor is not None else None
-        self._live_seen = 0
         # The frames after the snapshot that were already placed are linearized again at the new anchor.
         waiting = {f.index for f in self._waiting}
         redo = [f for f in self._since_batch if f.index not in waiting]
         if self._live is not None and redo:
             try:
                 self._fold(redo)
-                self._live_seen = len(redo)
             except EyesyncError as err:
                 with self._lock:
                     self._last_error = f"live update: {err}"
@@ -405,8 +406,9 @@ class EyesyncService:
         if self._live is not None:
             est = self._live.estimate(est)
         stats = dict(est.get("stats", {}))
-        # Counts of what this estimate includes: the batch solve's, plus the line frames folded in since.
-        stats["line_detections"] = stats.get("line_detections", 0) + self._live_seen
+        # Counts of what this estimate includes: the batch solve's, plus the line frames folded in since
+        # (frames waiting for the next batch solve are not in it yet).
+        stats["line_detections"] = stats.get("line_detections", 0) + (self._live.frames if self._live else 0)
         stats["live"] = {"frames_folded_since_batch": self._live.frames if self._live else 0,
                          "batch_messages": self._batch.n_messages, "batch_seconds": round(self._batch.seconds, 3)}
         est = dict(est, stats=stats)

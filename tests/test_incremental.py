@@ -1,11 +1,12 @@
 """Live updates between batch solves: frames folded into the last batch solution agree with a new batch solve."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
-from service.estimator import Estimator
+from service.estimator import Estimator, EstimatorConfig
 from service.incremental import IncrementalLine
 from service.joint_buffer import JointWindow, SeqWindow
 from service.messages import parse
@@ -66,3 +67,24 @@ def test_seq_window_finds_duplicates_in_bounded_memory():
     assert s.check(19) == "duplicate"
     assert s.check(5) == "stale"
     assert len(s._seen) == 10
+
+
+def test_summarized_old_frames_keep_their_information(two_lap_log):
+    """A window of line frames with the older ones summarized: near the full batch, memory bounded."""
+    full = _estimator(two_lap_log)
+    ref = full.solve()
+    lines = sum(t == "camera/line" for t, _, _ in two_lap_log)
+    est = Estimator(dataclasses.replace(EstimatorConfig(), max_line_frames=int(0.5 * lines)))
+    for i, (topic, _, payload) in enumerate(two_lap_log):
+        est.add(topic, json.dumps(payload).encode())
+        if topic == "camera/line" and len(est.lines) % 40 == 0 and len(est.lines) > 20:
+            est.solve()  # as the service's batch process does, now and then
+    got = est.solve()
+    assert est.summaries and len(est.lines) <= int(0.5 * lines)
+    assert len(est.joints) < 0.8 * len(full.joints)
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        s = ref[name]["sigma"]
+        # Measured on 6 laps: 0.2-1.1 sigma apart (the oldest frames are linearized where the estimate
+        # stood when they were summarized), sigma 1.01-1.08x (their information on the curve is given up).
+        assert abs(got[name]["value"] - ref[name]["value"]) < 1.5 * s, name
+        assert 0.999 * s <= got[name]["sigma"] < 1.3 * s, name
