@@ -82,10 +82,39 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from clients.demo import run_board_demo, run_sync_demo
+    if args.synthetic:
+        from clients.demo import run_board_demo, run_sync_demo
 
-    run_board_demo(args.out, seed=args.seed, views=args.views)
-    run_sync_demo(args.out, seed=args.seed)
+        seed = 1 if args.seed is None else args.seed
+        run_board_demo(args.out, seed=seed, views=args.views or 12)
+        run_sync_demo(args.out, seed=seed)
+        return 0
+    from clients.demo_loop import DemoConfig, run_demo
+
+    overrides = {k: v for k, v in (("board_views", args.views), ("adapt_runs", args.runs),
+                                   ("supersample", args.supersample)) if v is not None}
+    overrides.update(seed=0 if args.seed is None else args.seed, robot=args.robot, joint_noise=args.joint_noise,
+                     time_offset=args.time_offset)
+    if args.no_second_layout:
+        overrides["second_layout"] = None
+    config = DemoConfig.quick(**overrides) if args.quick else DemoConfig(**overrides)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # The whole run's log records (the service's included) go to OUT/demo.log; the terminal keeps its level.
+    root = logging.getLogger()
+    for h in root.handlers:
+        h.setLevel(max(h.level, root.level))
+    handler = logging.FileHandler(out / "demo.log", mode="w")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    level = root.level
+    root.setLevel(min(level, logging.INFO))
+    try:
+        run_demo(out, config, json_path=args.json)
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+        root.setLevel(level)
     return 0
 
 
@@ -115,7 +144,8 @@ def _cmd_serve(args) -> int:
         setup = setup.get("setup", setup)
     cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
                         log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup,
-                        relinearize_period=args.relinearize_period, rotate_bytes=int(args.rotate_mb * 2**20))
+                        relinearize_period=args.relinearize_period, rotate_bytes=int(args.rotate_mb * 2**20),
+                        batch_line_frames=args.batch_line_frames)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -211,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--relinearize-period", type=float, default=1.0,
                     help="seconds between the starts of two background batch solves")
     sv.add_argument("--rotate-mb", type=float, default=256.0, help="start a new log file after this many MB")
+    sv.add_argument("--batch-line-frames", type=int, default=15_000,
+                    help="line frames the batch solver keeps before summarizing the oldest (bounded memory)")
     sv.set_defaults(func=_cmd_serve)
 
     qy = sub.add_parser("query", help="print the current estimate of a running service")
@@ -221,10 +253,25 @@ def build_parser() -> argparse.ArgumentParser:
     qy.add_argument("--status", action="store_true", help="also the service's status")
     qy.set_defaults(func=_cmd_query)
 
-    d = sub.add_parser("demo", help="simulated board calibration and synchronization: log, solve, compare with the truth")
-    d.add_argument("--out", default="eyesync-demo", help="folder for the log, truth, Estimate and plot")
-    d.add_argument("--views", type=int, default=12)
-    d.add_argument("--seed", type=int, default=1)
+    d = sub.add_parser("demo", help="the live service and a simulated robot cell in closed loop: Lange & "
+                                     "Hirzinger's three phases and Table I (--synthetic: the logged simulations)")
+    d.add_argument("--out", default="eyesync-demo", help="folder for plots, the service log and report.txt")
+    d.add_argument("--quick", action="store_true", help="the short variant (under 2 minutes): fewer board views "
+                                                        "and runs, no supersampling, no rows 3-7")
+    d.add_argument("--json", help="write the per-run errors and the final estimate beside the truth to this file")
+    d.add_argument("--views", type=int, default=None, help="static board views (default 16, --quick 10; "
+                                                           "--synthetic 12)")
+    d.add_argument("--runs", type=int, default=None, help="adaptation runs with everything compensated (default 3, "
+                                                          "--quick 2)")
+    d.add_argument("--supersample", type=int, default=None, help="render at this multiple and average "
+                                                                 "(default 2, --quick 1)")
+    d.add_argument("--robot", choices=["nominal", "table2"], default="nominal", help="the cell's TRUE kinematics")
+    d.add_argument("--time-offset", type=float, default=0.010, help="injected camera time offset dt (s)")
+    d.add_argument("--joint-noise", type=float, default=0.0, help="white noise on the reported joint angles (rad)")
+    d.add_argument("--no-second-layout", action="store_true", help="skip the runs on a second cable layout")
+    d.add_argument("--seed", type=int, default=None, help="seed (default 0; --synthetic 1)")
+    d.add_argument("--synthetic", action="store_true", help="the earlier demo instead: simulated logs (board "
+                                                            "calibration vs OpenCV, the three phases) solved in batch")
     d.set_defaults(func=_cmd_demo)
     return p
 

@@ -31,12 +31,14 @@ from service.dense_solver import covariance
 from service.estimate import hand_eye_covariance_flange
 from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, OFFSETS_KEY, X_KEY
 from service.line_problem import line_images_at
+from factors.line_factor import LineImages
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
 
-# Images with a point this close to an end of the reference curve (m) are not folded in: the curve
-# does not reach past its ends, so their residuals would be wrong; they wait for the next batch solve.
+# Points this close to an end of the reference curve (m) are not folded in: the curve does not reach
+# past its ends, so their residuals would be wrong.
 _END_MARGIN = 2e-3
+_MIN_POINTS = 5  # points a frame needs inside the reference to be folded in
 
 
 @dataclass
@@ -94,13 +96,17 @@ class IncrementalLine:
         st = a.state
         system = dataclasses.replace(a.system, images=None, joints=joints)
         images, s = line_images_at(dets, system, st.X, st.dt, st.c, a.theta, a.skew, a.outlier_px)
-        length = a.system.curve.length
-        outside = np.zeros(images.n_images, bool)
-        np.logical_or.at(outside, images.image, (s < _END_MARGIN) | (s > length - _END_MARGIN))
-        keep = np.flatnonzero(~outside)
+        # Points whose foot falls at an end of the reference are dropped (their residual would be
+        # measured to the clipped end point); a frame left with too few points waits for a batch solve.
+        inside = (s >= _END_MARGIN) & (s <= a.system.curve.length - _END_MARGIN)
+        counts = np.bincount(images.image[inside], minlength=images.n_images)
+        keep = np.flatnonzero(counts >= _MIN_POINTS)
         if len(keep) == 0:
             return FrameFold(0, len(dets))
-        system.images = images if len(keep) == images.n_images else images.subset(keep)
+        pts = inside & np.isin(images.image, keep)
+        remap = np.full(images.n_images, -1)
+        remap[keep] = np.arange(len(keep))
+        system.images = LineImages(images.rays[pts], remap[images.image[pts]], images.stamps[keep], images.k_px[pts])
         ln = system.evaluate(st, jacobians=True)
         c = a.n_cal
         self.H[:c, :c] += ln.H_cal

@@ -119,7 +119,7 @@ def test_many_logs_in_parallel(tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    r = run(["demo", "--out", str(tmp_path), "--views", "8"])
+    r = run(["demo", "--synthetic", "--out", str(tmp_path), "--views", "8"])
     assert r.returncode == 0, r.stderr
     for name in ("board.mcap", "board.truth.json", "board.json", "board_calibration.png", "three_phases.json"):
         assert (tmp_path / name).exists(), name
