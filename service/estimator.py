@@ -216,6 +216,17 @@ class Estimator:
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(problem.graph)
         graph.push_back(data.priors)
+        board_cov_theta = None
+        if values.exists(INTRINSICS_KEY):
+            # The line rays are undistorted with the board solution's intrinsics and do not depend on them
+            # (no Jacobian through the undistortion yet): hold them there, or the joint solve moves them in
+            # the board factors alone while X fits the lines with the old ones (seen: cx +1.5 px -> +3 px,
+            # a hand-eye consistent with neither). Their sigma is the board solution's.
+            board_cov_theta = marginals(problem.graph, board_values).marginalCovariance(INTRINSICS_KEY)
+            hold = np.maximum(np.sqrt(np.maximum(np.diag(board_cov_theta), 0.0)) * 1e-4, 1e-9)
+            # smart=False: GTSAM would otherwise make such small sigmas a constrained model, which its
+            # Hessian (the dense solver's input) refuses.
+            graph.add(gtsam.PriorFactorVector(INTRINSICS_KEY, theta, gtsam.noiseModel.Diagonal.Sigmas(hold, False)))
         for summary in self.summaries:
             graph.add(summary.factor())
         for key, v in data.initial.items():
@@ -239,7 +250,8 @@ class Estimator:
                  "line_points_outliers": data.outliers,
                  "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
                  "line_reference_length_m": data.block.system.curve.length}
-        return problem, res.values, res.marginals, res.info, stats
+        cov = res.marginals if board_cov_theta is None else _WithBlock(res.marginals, INTRINSICS_KEY, board_cov_theta)
+        return problem, res.values, cov, res.info, stats
 
 
     def _summarize_oldest(self, block, values: gtsam.Values, lateral_per_image: np.ndarray) -> None:
@@ -260,6 +272,16 @@ class Estimator:
             keep |= np.abs(t - det.stamp) <= self.config.static_window + 2 * self.config.line.dt_prior_sigma
         self.joints.prune(keep)
         log.info("summarized %d old line frames; keeping %d", len(idx), len(self.lines))
+
+
+class _WithBlock:
+    """Marginal covariances with one key's block taken from elsewhere (``marginalCovariance`` interface)."""
+
+    def __init__(self, inner, key: int, block: np.ndarray):
+        self.inner, self.key, self.block = inner, key, block
+
+    def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam's name)
+        return self.block.copy() if key == self.key else self.inner.marginalCovariance(key)
 
 
 def line_robot(spec: ProblemSpec, params: tuple[int, ...], c: np.ndarray | None, mode: str):
