@@ -879,7 +879,7 @@ def main(argv: list[str] | None = None) -> dict:
             "load_average_start": load_start, "load_average_end": os.getloadavg(),
             "log": {**log_info, "generated": args.log is None, "seed": args.seed if args.log is None else None,
                     "path": str(args.log) if args.log else None},
-            "service_repo": str(args.service_repo),
+            "service_repo": "." if args.service_repo == REPO else str(args.service_repo),
             "service_git": git if args.service_repo == REPO else git_describe(args.service_repo),
             "service_label": args.service_label,
             "min_period_s": args.min_period, "congestion": args.congestion, "goals": GOALS,
