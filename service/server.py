@@ -255,7 +255,7 @@ class EyesyncService:
             return
         for path in sorted(self.cfg.log_dir.glob(f"{self.cfg.robot}-*.mcap")):
             for rec in read_log(path):
-                if rec.topic == "setup" and self.setup is not None and rec.data == self.setup.raw:
+                if rec.topic == "setup" and self.setup is not None and _same_json(rec.data, self.setup.raw):
                     continue  # each file repeats the Setup
                 if self._ingest(rec.topic, rec.data, rec.log_time_ns, log_it=False):
                     self._replayed += 1
@@ -469,6 +469,13 @@ class EyesyncService:
 
     def _on_status_query(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _same_json(payload: bytes, obj: dict) -> bool:
+    try:
+        return json.loads(payload) == obj
+    except (ValueError, UnicodeDecodeError):
+        return False
 
 
 def _percentiles(x: np.ndarray) -> dict | None:

@@ -276,3 +276,30 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
     batch = solve_log(service.log_path)
     for name in ("time_offset", "scale_error", "rotation_error"):
         assert final[name]["value"] == pytest.approx(batch[name]["value"], rel=1e-9, abs=1e-12), name
+
+
+def test_log_rotation_files_stand_alone_and_replay_whole(tmp_path, board_sim):
+    from service.log import read_log
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohOptions(connect=[endpoint])
+    cfg = ServiceConfig(robot="rot", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, rotate_bytes=40_000)
+    n_cam = sum(1 for t, _, _ in board_sim.messages if t == "camera/target")
+    with EyesyncService(cfg) as first, zenoh.open(client.config()) as s:
+        time.sleep(0.3)
+        publish(s, "rot", board_sim.messages)
+        assert wait_for(lambda: sum(first._accepted.values()) == len(board_sim.messages) and first._queue.empty())
+    live = first.latest
+    files = sorted(tmp_path.glob("rot-*.mcap"))
+    assert len(files) >= 3
+    records = [list(read_log(f)) for f in files]
+    # Each file after a rotation starts with the Setup in force (the first one with whatever came first:
+    # Zenoh does not order messages across keys).
+    assert all(r[0].topic == "setup" for r in records[1:])
+    logged = sum(len(r) for r in records) - (len(files) - 1)  # the Setup is repeated once per extra file
+    assert logged == len(board_sim.messages)
+    with EyesyncService(ServiceConfig(robot="rot", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path)) as second:
+        assert second._replayed == len(board_sim.messages)
+        assert wait_for(lambda: second.latest is not None and second.latest["stats"]["target_detections"] == n_cam)
+        again = second.latest
+    np.testing.assert_allclose(again["T_flange_camera"], live["T_flange_camera"], atol=1e-9)
