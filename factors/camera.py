@@ -161,6 +161,16 @@ def undistort(theta: np.ndarray, skew: float, pixels_uv: np.ndarray) -> np.ndarr
     return out.reshape(-1, 2)
 
 
+def undistort_jacobian(theta: np.ndarray, skew: float, xy: np.ndarray) -> np.ndarray:
+    """``d xy / d theta`` (N, 2, len(theta)) of undistorted coordinates ``xy`` (N, 2) of fixed pixels.
+
+    Implicit derivative of ``project(theta, xy) = uv``: ``-(d uv / d xy)^-1 d uv / d theta``.
+    """
+    p = np.column_stack([xy, np.ones(len(xy))])
+    _, d_uv_d_p, d_uv_d_theta = project(theta, skew, p, jacobians=True)
+    return -np.linalg.solve(d_uv_d_p[:, :, :2], d_uv_d_theta)
+
+
 def camera_from_dict(d: dict) -> Camera:
     """From the contract's ``{"width", "height", "K", "dist"}``."""
     try:

@@ -10,9 +10,11 @@ Per point j of image i (contract, "What the estimated numbers mean"):
 
 ``k_j`` (px/m) turns metres across the curve into pixels along the image row,
 the direction the detector measures, so residuals are in pixels. Unknowns: X,
-dt, dz, da, the DH corrections ``c`` and the curve's spline coefficients. The
-intrinsics are held (rays are undistorted once): line images do not determine
-them, the board views do.
+dt, dz, da, the DH corrections ``c``, optionally the intrinsics ``theta`` and
+the curve's spline coefficients. The rays are undistorted once, at ``theta0``;
+with ``drays_dtheta`` they follow ``theta`` to first order (the intrinsics move
+by a fraction of a pixel from the board solution the lines start at), so the
+line images and the board views agree on one camera.
 
 The joint noise moves all points of an image together; ``U = d e / d q =
 de_pose J_q`` (per image, N_i x 6) carries it into each image's covariance
@@ -45,6 +47,8 @@ class LineImages:
     image: np.ndarray
     stamps: np.ndarray
     k_px: np.ndarray
+    drays_dtheta: np.ndarray | None = None  # (P, 2, n_theta) d [x, y] / d theta at theta0
+    theta0: np.ndarray | None = None  # (n_theta,) the intrinsics the rays were undistorted with
 
     @property
     def n_images(self) -> int:
@@ -53,7 +57,8 @@ class LineImages:
     def chunk(self, start: int, stop: int) -> "LineImages":
         """Images ``start .. stop - 1`` (their points are contiguous), renumbered from 0."""
         a, b = np.searchsorted(self.image, [start, stop])
-        return LineImages(self.rays[a:b], self.image[a:b] - start, self.stamps[start:stop], self.k_px[a:b])
+        return LineImages(self.rays[a:b], self.image[a:b] - start, self.stamps[start:stop], self.k_px[a:b],
+                          None if self.drays_dtheta is None else self.drays_dtheta[a:b], self.theta0)
 
     def subset(self, images: np.ndarray) -> "LineImages":
         """The images at indices ``images`` (sorted), renumbered 0..len-1."""
@@ -61,7 +66,15 @@ class LineImages:
         keep = np.isin(self.image, images)
         remap = np.full(self.n_images, -1)
         remap[images] = np.arange(len(images))
-        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep])
+        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep],
+                          None if self.drays_dtheta is None else self.drays_dtheta[keep], self.theta0)
+
+    def points(self, keep: np.ndarray, images: np.ndarray) -> "LineImages":
+        """The points ``keep`` (P,) bool of the images ``images`` (sorted, holding every kept point)."""
+        remap = np.full(self.n_images, -1)
+        remap[images] = np.arange(len(images))
+        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep],
+                          None if self.drays_dtheta is None else self.drays_dtheta[keep], self.theta0)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -100,7 +113,7 @@ class LineEvaluation:
     """Residuals and Jacobians of ``LineImages`` at one state (rows = points)."""
 
     e: np.ndarray  # (P,) px
-    J_cal: np.ndarray | None = None  # (P, 9 + m): X (6), dt, dz, da, c (m)
+    J_cal: np.ndarray | None = None  # (P, 9 + m [+ n_theta]): X (6), dt, dz, da, c (m)[, theta]
     coef_idx: np.ndarray | None = None  # (P, 4) spline coefficient indices
     J_coef: np.ndarray | None = None  # (P, 4) d e / d coefs[coef_idx]
     de_pose: np.ndarray | None = None  # (P, 6) d e / d xi_flange (right perturbation)
@@ -113,7 +126,8 @@ class LineEvaluation:
 def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], robot: Robot, params: tuple[int, ...],
                    plane: PlaneFrame, curve: ReferenceCurve, X: np.ndarray, dt: float, dz: float, da: float,
                    c: np.ndarray | None, coefs: np.ndarray, pixel_sigma: float = 1.0, robust: str = "none",
-                   robust_k: float = 3.0, jacobians: bool = False, s_guess: np.ndarray | None = None) -> LineEvaluation:
+                   robust_k: float = 3.0, jacobians: bool = False, s_guess: np.ndarray | None = None,
+                   theta: np.ndarray | None = None) -> LineEvaluation:
     """Evaluate all line points.
 
     Parameters
@@ -133,11 +147,17 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
         Spline coefficients of the curve's normal offsets (m).
     s_guess : ndarray, shape (P,), optional
         Foot-point arc lengths of a previous evaluation (skips the KD-tree search).
+    theta : ndarray, optional
+        Intrinsics; with ``images.drays_dtheta`` the rays follow them and ``J_cal`` gets their columns.
     """
     T_bf, V, J_c, J_q, w2 = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c)
     XR = X @ rot_z(da)
     T_cam = T_bf @ XR  # (M, 4, 4)
     img, rays, n = images.image, images.rays, plane.normal
+    with_theta = theta is not None and images.drays_dtheta is not None
+    if with_theta:
+        rays = rays.copy()
+        rays[:, :2] += images.drays_dtheta @ (np.asarray(theta) - images.theta0)
     R = T_cam[img, :3, :3]
     n_cam = (np.swapaxes(T_cam[:, :3, :3], 1, 2) @ n)[img]  # plane normal in the camera frame
     n_ray = np.einsum("pi,pi->p", n_cam, rays)
@@ -169,11 +189,16 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
     de_bf = de_cam @ adjoint(np.linalg.inv(XR))
     m = J_c.shape[2]
-    J_cal = np.empty((len(e), 9 + m))
+    n_th = images.drays_dtheta.shape[2] if with_theta else 0
+    J_cal = np.empty((len(e), 9 + m + n_th))
     J_cal[:, :6] = de_cam @ adjoint(rot_z(-da))
     J_cal[:, 6] = np.einsum("pi,pi->p", de_bf, V[img])
     J_cal[:, 7] = k * lam * g_d
     J_cal[:, 8] = de_cam[:, 2]
     if m:
-        J_cal[:, 9:] = np.einsum("pi,pij->pj", de_bf, J_c[img])
+        J_cal[:, 9:9 + m] = np.einsum("pi,pij->pj", de_bf, J_c[img])
+    if with_theta:
+        # d p / d ray = (1 + dz) (lam R - d (dlam/dray)^T), dlam/dray = -lam n_cam / n_ray; only x, y move.
+        de_dray = (k * scale * lam)[:, None] * (g_cam - (g_d / n_ray)[:, None] * n_cam)
+        J_cal[:, 9 + m:] = np.einsum("pi,pij->pj", de_dray[:, :2], images.drays_dtheta)
     return LineEvaluation(e, J_cal, idx, -B * k[:, None], de_bf, J_q, w2, rw, s)

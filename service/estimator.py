@@ -212,21 +212,15 @@ class Estimator:
         line_spec, line_params, c = line_robot(dense_spec, problem.kinematic_params, c, self.config.line_kinematics)
         data = build_line_data(line_spec, line_params, self.lines, joints, theta,
                                values.atPose3(X_KEY).matrix(), c, setup.line_plane_normal, setup.line_plane_offset,
-                               self.config.line, self.config.robust, self.config.robust_k, dt0, bool(moving))
+                               self.config.line, self.config.robust, self.config.robust_k, dt0, bool(moving),
+                               # The rays follow the intrinsics (first order): the lines and the board views then
+                               # agree on one camera. Held (rays fixed, intrinsics free in the board factors
+                               # alone), the published intrinsics drifted from those X was fitted with (a demo
+                               # seed: cx +1.5 -> +3 px, adapted path error 0.60 mm instead of 0.04 mm).
+                               refine_intrinsics=values.exists(INTRINSICS_KEY))
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(problem.graph)
         graph.push_back(data.priors)
-        board_cov_theta = None
-        if values.exists(INTRINSICS_KEY):
-            # The line rays are undistorted with the board solution's intrinsics and do not depend on them
-            # (no Jacobian through the undistortion yet): hold them there, or the joint solve moves them in
-            # the board factors alone while X fits the lines with the old ones (seen: cx +1.5 px -> +3 px,
-            # a hand-eye consistent with neither). Their sigma is the board solution's.
-            board_cov_theta = marginals(problem.graph, board_values).marginalCovariance(INTRINSICS_KEY)
-            hold = np.maximum(np.sqrt(np.maximum(np.diag(board_cov_theta), 0.0)) * 1e-4, 1e-9)
-            # smart=False: GTSAM would otherwise make such small sigmas a constrained model, which its
-            # Hessian (the dense solver's input) refuses.
-            graph.add(gtsam.PriorFactorVector(INTRINSICS_KEY, theta, gtsam.noiseModel.Diagonal.Sigmas(hold, False)))
         for summary in self.summaries:
             graph.add(summary.factor())
         for key, v in data.initial.items():
@@ -250,8 +244,7 @@ class Estimator:
                  "line_points_outliers": data.outliers,
                  "line_points": n_pts, "line_chi2_per_point": ev.chi2 / max(n_pts, 1),
                  "line_reference_length_m": data.block.system.curve.length}
-        cov = res.marginals if board_cov_theta is None else _WithBlock(res.marginals, INTRINSICS_KEY, board_cov_theta)
-        return problem, res.values, cov, res.info, stats
+        return problem, res.values, res.marginals, res.info, stats
 
 
     def _summarize_oldest(self, block, values: gtsam.Values, lateral_per_image: np.ndarray) -> None:
@@ -272,16 +265,6 @@ class Estimator:
             keep |= np.abs(t - det.stamp) <= self.config.static_window + 2 * self.config.line.dt_prior_sigma
         self.joints.prune(keep)
         log.info("summarized %d old line frames; keeping %d", len(idx), len(self.lines))
-
-
-class _WithBlock:
-    """Marginal covariances with one key's block taken from elsewhere (``marginalCovariance`` interface)."""
-
-    def __init__(self, inner, key: int, block: np.ndarray):
-        self.inner, self.key, self.block = inner, key, block
-
-    def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam's name)
-        return self.block.copy() if key == self.key else self.inner.marginalCovariance(key)
 
 
 def line_robot(spec: ProblemSpec, params: tuple[int, ...], c: np.ndarray | None, mode: str):

@@ -29,9 +29,8 @@ import scipy.linalg
 
 from service.dense_solver import covariance
 from service.estimate import hand_eye_covariance_flange
-from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, OFFSETS_KEY, X_KEY
+from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY
 from service.line_problem import line_images_at
-from factors.line_factor import LineImages
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
 
@@ -45,7 +44,7 @@ _MIN_POINTS = 5  # points a frame needs inside the reference to be folded in
 class LineAnchor:
     """What a batch solve hands the live updater (picklable: it crosses from the solver process).
 
-    ``info`` is the inverse of the batch's marginal covariance over ``[X, dt, dz, da, c, coefs]``;
+    ``info`` is the inverse of the batch's marginal covariance over ``[X, dt, dz, da, c, theta, coefs]``;
     ``system`` is the batch's line system without its images and joint states.
     """
 
@@ -59,7 +58,8 @@ class LineAnchor:
     @classmethod
     def from_solution(cls, block, values: gtsam.Values, marginals, theta: np.ndarray, skew: float,
                       outlier_px: float) -> "LineAnchor":
-        keys = [X_KEY, DT_KEY, DZ_KEY, DA_KEY] + ([OFFSETS_KEY] if block.has_c else []) + [COEF_KEY]
+        keys = ([X_KEY, DT_KEY, DZ_KEY, DA_KEY] + ([OFFSETS_KEY] if block.has_c else [])
+                + ([INTRINSICS_KEY] if block.n_theta else []) + [COEF_KEY])
         sl = marginals.layout.slices
         idx = np.concatenate([np.arange(sl[k].start, sl[k].stop) for k in keys])
         C = marginals.cov[np.ix_(idx, idx)]
@@ -69,7 +69,7 @@ class LineAnchor:
 
     @property
     def n_cal(self) -> int:
-        return 9 + (len(self.state.c) if self.state.c is not None else 0)
+        return self.state.n_cal
 
 
 @dataclass
@@ -95,7 +95,9 @@ class IncrementalLine:
         a = self.anchor
         st = a.state
         system = dataclasses.replace(a.system, images=None, joints=joints)
-        images, s = line_images_at(dets, system, st.X, st.dt, st.c, a.theta, a.skew, a.outlier_px)
+        theta = st.theta if st.theta is not None else a.theta
+        images, s = line_images_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px,
+                                   refine_intrinsics=st.theta is not None)
         # Points whose foot falls at an end of the reference are dropped (their residual would be
         # measured to the clipped end point); a frame left with too few points waits for a batch solve.
         inside = (s >= _END_MARGIN) & (s <= a.system.curve.length - _END_MARGIN)
@@ -104,9 +106,7 @@ class IncrementalLine:
         if len(keep) == 0:
             return FrameFold(0, len(dets))
         pts = inside & np.isin(images.image, keep)
-        remap = np.full(images.n_images, -1)
-        remap[keep] = np.arange(len(keep))
-        system.images = LineImages(images.rays[pts], remap[images.image[pts]], images.stamps[keep], images.k_px[pts])
+        system.images = images.points(pts, keep)
         ln = system.evaluate(st, jacobians=True)
         c = a.n_cal
         self.H[:c, :c] += ln.H_cal

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factors.camera import undistort
+from factors.camera import undistort, undistort_jacobian
 from factors.errors import EyesyncError
 from factors.exposure import exposure_flange_poses
 from factors.line_curve import PlaneFrame, ReferenceCurve, image_outliers, order_points_along_curve
 from factors.line_factor import LineImages, reconstruct
-from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
+from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
 
@@ -46,22 +46,27 @@ class LineConfig:
 
 @dataclass
 class LineBlock:
-    """The line images as a ``dense_solver.Block`` over X, dt, dz, da, [c], and the curve."""
+    """The line images as a ``dense_solver.Block`` over X, dt, dz, da, [c], [intrinsics] and the curve."""
 
     system: LineSystem
     has_c: bool
+    n_c: int = 0  # DH corrections the line rows see
+    n_theta: int = 0  # intrinsics the line rows refine (0: held)
 
     @property
     def cal_keys(self) -> list[tuple[int, slice]]:
         keys = [(X_KEY, slice(0, 6)), (DT_KEY, slice(6, 7)), (DZ_KEY, slice(7, 8)), (DA_KEY, slice(8, 9))]
         if self.has_c:
-            keys.append((OFFSETS_KEY, slice(9, None)))
+            keys.append((OFFSETS_KEY, slice(9, 9 + self.n_c)))
+        if self.n_theta:
+            keys.append((INTRINSICS_KEY, slice(9 + self.n_c, 9 + self.n_c + self.n_theta)))
         return keys
 
     def state(self, values: gtsam.Values) -> LineState:
         return LineState(values.atPose3(X_KEY).matrix(), float(values.atVector(DT_KEY)[0]),
                          float(values.atVector(DZ_KEY)[0]), float(values.atVector(DA_KEY)[0]),
-                         values.atVector(OFFSETS_KEY) if self.has_c else None, values.atVector(COEF_KEY))
+                         values.atVector(OFFSETS_KEY) if self.has_c else None, values.atVector(COEF_KEY),
+                         values.atVector(INTRINSICS_KEY) if self.n_theta else None)
 
     def normal(self, values: gtsam.Values, jacobians: bool):
         ln = self.system.evaluate(self.state(values), jacobians)
@@ -116,8 +121,11 @@ def _linear_prior(key: int, A: np.ndarray, sigma: float) -> gtsam.CustomFactor:
 def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list[LineDetection],
                     joints: tuple[np.ndarray, np.ndarray], theta: np.ndarray, X: np.ndarray, c: np.ndarray | None,
                     plane_normal: np.ndarray, plane_offset: float, config: LineConfig, robust: str, robust_k: float,
-                    dt0: float = 0.0, have_dt: bool = False) -> LineData:
-    """Rays, reference curve, priors and the vectorized block of the line detections."""
+                    dt0: float = 0.0, have_dt: bool = False, refine_intrinsics: bool = False) -> LineData:
+    """Rays, reference curve, priors and the vectorized block of the line detections.
+
+    With ``refine_intrinsics`` the rays follow the intrinsics variable to first order from ``theta``.
+    """
     stamps_j = joints[0]
     W = 2.0 * config.dt_prior_sigma
     dets = [d for d in sorted(detections, key=lambda d: d.stamp)
@@ -130,7 +138,8 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     pts = _line_points(dets, spec.robot, params, c, joints, X, dt0, theta, spec.camera.skew, plane,
                        max(config.outlier_px, 8 * spec.pixel_sigma))
     curve = ReferenceCurve.from_polyline(order_points_along_curve(plane.to_2d(pts.p)), config.knot_spacing)
-    images = LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, plane, curve, pts))
+    images = LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, plane, curve, pts),
+                        *(_ray_jacobian(theta, spec.camera.skew, pts.rays) if refine_intrinsics else (None, None)))
     system = LineSystem(images, joints, spec.robot, params, plane, curve, spec.pixel_sigma, spec.joint_sigma,
                         robust, robust_k)
 
@@ -147,7 +156,8 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
         priors.add(_linear_prior(COEF_KEY, _second_difference(K), config.smoothness_sigma))
     log.info("line block: %d images, %d points, reference %.3f m, %d coefficients", len(dets), len(pts.rays),
              curve.length, K)
-    return LineData(LineBlock(system, c is not None), priors, initial,
+    block = LineBlock(system, c is not None, len(c) if c is not None else 0, len(theta) if refine_intrinsics else 0)
+    return LineData(block, priors, initial,
                     {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
                     np.bincount(pts.image, np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset,
                                 minlength=len(dets)).astype(int))
@@ -195,8 +205,14 @@ def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurv
     return theta[0] / pts.depth / np.maximum(cos, 0.2)
 
 
+def _ray_jacobian(theta: np.ndarray, skew: float, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d [x, y] / d theta (P, 2, n), theta0)`` of undistorted rays (P, 3) at ``theta``."""
+    return undistort_jacobian(theta, skew, rays[:, :2]), np.array(theta, dtype=float)
+
+
 def line_images_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray, dt: float, c: np.ndarray | None,
-                   theta: np.ndarray, skew: float, outlier_px: float) -> tuple[LineImages, np.ndarray]:
+                   theta: np.ndarray, skew: float, outlier_px: float,
+                   refine_intrinsics: bool = False) -> tuple[LineImages, np.ndarray]:
     """More images for an existing ``system`` (its curve, plane, robot): ``(images, foot arc lengths (P,))``.
 
     Used by the live service to fold in new frames at a solved state. The arc lengths tell the caller
@@ -205,4 +221,6 @@ def line_images_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray,
     pts = _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
                        outlier_px)
     s = system.curve.foot(system.plane.to_2d(pts.p))[0]
-    return LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, system.plane, system.curve, pts)), s
+    extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
+    return LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, system.plane, system.curve, pts),
+                      *extra), s

@@ -37,11 +37,17 @@ class LineState:
     da: float
     c: np.ndarray | None  # (m,) DH corrections or None
     coefs: np.ndarray  # (K,) spline coefficients
+    theta: np.ndarray | None = None  # intrinsics, when the line images refine them (``LineImages.drays_dtheta``)
+
+    @property
+    def n_cal(self) -> int:
+        """Calibration unknowns of the line rows: X (6), dt, dz, da, c (m), theta."""
+        return 9 + (len(self.c) if self.c is not None else 0) + (len(self.theta) if self.theta is not None else 0)
 
 
 @dataclass
 class LineNormal:
-    """``chi2`` and the normal-equation blocks: ``cal`` = [X (6), dt, dz, da, c (m)], ``w`` = coefficients."""
+    """``chi2`` and the normal-equation blocks: ``cal`` = [X (6), dt, dz, da, c (m), theta], ``w`` = coefficients."""
 
     chi2: float
     H_cal: np.ndarray | None = None
@@ -82,7 +88,7 @@ class LineSystem:
     def evaluate(self, st: LineState, jacobians: bool = True) -> LineNormal:
         """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``."""
         K = self.curve.n_coefficients
-        n_cal = 9 + (len(st.c) if st.c is not None else 0)
+        n_cal = st.n_cal
         out = LineNormal(0.0)
         if jacobians:
             out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
@@ -91,7 +97,7 @@ class LineSystem:
             imgs = self.images.chunk(a, min(a + self.chunk_images, self.images.n_images))
             ev = line_residuals(imgs, self.joints, self.robot, self.params, self.plane, self.curve, st.X, st.dt,
                                 st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
-                                jacobians=True, s_guess=self._s_cache.get(a))
+                                jacobians=True, s_guess=self._s_cache.get(a), theta=st.theta)
             self._s_cache[a] = ev.s
             if a not in self._noise:
                 self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, ev.robust_w)

@@ -127,3 +127,37 @@ def test_normal_equations_equal_brute_force(scene):
     np.testing.assert_allclose(got.H_w, H[n:, n:], atol=1e-9 * scale)
     np.testing.assert_allclose(got.eta_cal, eta[:n], atol=1e-9 * np.abs(eta).max())
     np.testing.assert_allclose(got.eta_w, eta[n:], atol=1e-9 * np.abs(eta).max())
+
+
+def test_intrinsics_columns_match_numerical_derivative(scene):
+    """With ``drays_dtheta`` the rays follow the intrinsics: exactly undistorted pixels at theta0, first order off it."""
+    from factors.camera import project, undistort, undistort_jacobian
+
+    images, joints, plane, curve, st = scene
+    theta0 = np.array([2500.0, 2510.0, 690.0, 515.0, -0.08, 0.12, 1e-4, 1e-4])
+    uv = project(theta0, 0.0, images.rays)[0]
+    xy = undistort(theta0, 0.0, uv)
+    np.testing.assert_allclose(xy, images.rays[:, :2], atol=1e-12)
+    D = undistort_jacobian(theta0, 0.0, xy)
+    eps = 1e-5
+    for j in range(len(theta0)):  # the implicit derivative against undistorting again
+        t = theta0.copy()
+        t[j] += eps
+        num = (undistort(t, 0.0, uv) - xy) / eps
+        np.testing.assert_allclose(D[:, :, j], num, rtol=1e-3, atol=1e-9 / eps * 1e-3)
+    imgs = LineImages(images.rays, images.image, images.stamps, images.k_px, D, theta0)
+
+    def ev(theta, jac=False):
+        return line_residuals(imgs, joints, KR6_R900_NOMINAL, PARAMS, plane, curve, st.X, st.dt, st.dz, st.da, st.c,
+                              st.coefs, jacobians=jac, theta=theta)
+
+    e0 = ev(theta0, True)
+    np.testing.assert_allclose(e0.e, _eval(scene, st).e, atol=1e-12)  # at theta0 nothing changes
+    n_cal = 9 + len(PARAMS)
+    for j in range(len(theta0)):
+        h = 1e-3 if j < 4 else 1e-6
+        t1, t2 = theta0.copy(), theta0.copy()
+        t1[j] += h
+        t2[j] -= h
+        num = (ev(t1).e - ev(t2).e) / (2 * h)
+        np.testing.assert_allclose(e0.J_cal[:, n_cal + j], num, rtol=1e-4, atol=1e-4 * np.abs(num).max())
