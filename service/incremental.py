@@ -6,9 +6,11 @@ The live service runs two tiers (docs/service.md):
   over everything received; it is the periodic relinearization and gives the exact batch answer;
 - between two batch solves, each new line frame is **linearized once** at the last batch solution
   (its anchor) and added to the normal equations the anchor summarizes: its posterior information
-  over the line's variables ``[X (6), dt, dz, da, c (m), curve coefficients (K)]`` (the board views,
-  flange poses and intrinsics marginalized out). One Gauss-Newton step on that small dense system
-  gives the live estimate after every frame, in O(1) however much data came before.
+  over the line's variables ``[X (6), dt, dz, da, c (m), intrinsics (when refined), curve
+  coefficients (K)]`` (board pose and flange poses marginalized out). One Gauss-Newton step on that
+  small dense system gives the live estimate after every frame, in O(1) however much data came before.
+  The live estimate moves X, dt, dz and da; the intrinsics and joint offsets it reports stay at the
+  batch solution's until the next one.
 
 This is what iSAM2 with pre-linearized factors (``LinearContainerFactor``) would do here, without its
 costs: every line factor touches only the shared calibration variables, so the Bayes tree is one clique
