@@ -88,3 +88,33 @@ def test_summarized_old_frames_keep_their_information(two_lap_log):
         # stood when they were summarized), sigma 1.01-1.08x (their information on the curve is given up).
         assert abs(got[name]["value"] - ref[name]["value"]) < 1.5 * s, name
         assert 0.999 * s <= got[name]["sigma"] < 1.3 * s, name
+
+
+def test_summary_factor_is_the_frames_quadratic():
+    """The summary factor's cost is 0.5 d^T H d - g^T d (+ const) and its Jacobian matches at X0."""
+    import gtsam
+
+    from jacobians import assert_jacobians_match
+    from service.graph import DA_KEY, DT_KEY, DZ_KEY, X_KEY
+    from service.line_summary import LineSummary
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(12, 9))
+    H, g = A.T @ A, rng.normal(size=9)
+    X0 = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.1, -0.2, 3.0), np.array([0.04, -0.01, -0.09]))
+    s = LineSummary(H, g, X0.matrix(), [DT_KEY, DZ_KEY, DA_KEY], [np.array([0.01]), np.array([0.04]),
+                                                                   np.array([0.005])], 10, 0)
+    f = s.factor()
+
+    def values(d):
+        v = gtsam.Values()
+        v.insert(X_KEY, X0.retract(d[:6]))
+        for k, x0, dk in zip((DT_KEY, DZ_KEY, DA_KEY), (0.01, 0.04, 0.005), d[6:]):
+            v.insert(k, np.array([x0 + dk]))
+        return v
+
+    e0 = f.error(values(np.zeros(9)))
+    for _ in range(3):
+        d = 1e-4 * rng.normal(size=9)
+        assert f.error(values(d)) - e0 == pytest.approx(0.5 * d @ H @ d - g @ d, rel=1e-6, abs=1e-12)
+    assert_jacobians_match(f, values(np.zeros(9)))
