@@ -109,6 +109,7 @@ class IncrementalLine:
             return FrameFold(0, len(dets))
         pts = inside & np.isin(images.image, keep)
         system.images = images.points(pts, keep)
+        system.seed_foot_points(s[pts])  # found above: the evaluation needs no KD-tree search
         ln = system.evaluate(st, jacobians=True)
         c = a.n_cal
         self.H[:c, :c] += ln.H_cal

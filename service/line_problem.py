@@ -196,9 +196,13 @@ def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndar
     return _Points(rays, image, stamps, p, R, cc, depth, bad)
 
 
-def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: _Points) -> np.ndarray:
-    """(P,) px per metre across the curve at each point: the fixed scale of its residual."""
-    _, _, _, nrm = curve.foot(plane.to_2d(pts.p))
+def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: _Points,
+                      foot: tuple | None = None) -> np.ndarray:
+    """(P,) px per metre across the curve at each point: the fixed scale of its residual.
+
+    ``foot``: ``curve.foot`` of the points, when the caller has it already.
+    """
+    nrm = (foot or curve.foot(plane.to_2d(pts.p)))[3]
     row_dir = plane.to_2d(pts.cc + pts.R[:, :, 0]) - plane.to_2d(pts.cc)  # +u direction, in the plane
     row_dir /= np.maximum(np.linalg.norm(row_dir, axis=1, keepdims=True), 1e-12)
     cos = np.abs(np.einsum("pi,pi->p", row_dir, nrm))
@@ -220,7 +224,7 @@ def line_images_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray,
     """
     pts = _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
                        outlier_px)
-    s = system.curve.foot(system.plane.to_2d(pts.p))[0]
+    foot = system.curve.foot(system.plane.to_2d(pts.p))
     extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
-    return LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, system.plane, system.curve, pts),
-                      *extra), s
+    k_px = _pixels_per_metre(theta, system.plane, system.curve, pts, foot)
+    return LineImages(pts.rays, pts.image, pts.stamps, k_px, *extra), foot[0]

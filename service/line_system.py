@@ -81,6 +81,10 @@ class LineSystem:
         # the state would make the cost differ from the quadratic model LM steps on (seen: rejected steps).
         self._noise: dict[int, tuple] = {}
 
+    def seed_foot_points(self, s: np.ndarray) -> None:
+        """Foot-point arc lengths (P,) of the images, when known, for the first evaluation's search."""
+        self._s_cache[0] = np.asarray(s)
+
     def refresh_noise(self) -> None:
         """Recompute the joint-noise covariances at the next evaluation's state."""
         self._noise.clear()
@@ -129,15 +133,23 @@ class LineSystem:
         if not jacobians:
             return
         J = ev.J_cal
-        # The coefficient columns as a sparse (P, K) matrix: 4 B-spline entries per row.
-        Sw = scipy.sparse.csr_matrix((ev.J_coef.ravel(), ev.coef_idx.ravel(), np.arange(0, 4 * P + 1, 4)),
-                                     shape=(P, K))
+        # The coefficient columns as a (P, K) matrix with 4 B-spline entries per row: sparse for a batch,
+        # dense for the few points of a live frame (scipy.sparse's overhead was half of a frame's fold).
+        if P * K <= 50_000:
+            Sw = np.zeros((P, K))
+            np.add.at(Sw, (np.repeat(np.arange(P), 4), ev.coef_idx.ravel()), ev.J_coef.ravel())
+            lSw = lam[:, None] * Sw
+            H_w = Sw.T @ lSw
+        else:
+            Sw = scipy.sparse.csr_matrix((ev.J_coef.ravel(), ev.coef_idx.ravel(), np.arange(0, 4 * P + 1, 4)),
+                                         shape=(P, K))
+            lSw = Sw.multiply(lam[:, None]).tocsr()
+            H_w = (Sw.T @ lSw).toarray()
         lJ = lam[:, None] * J
         out.H_cal += lJ.T @ J
         out.eta_cal -= lJ.T @ e
         out.H_cal_w += (Sw.T @ lJ).T
-        lSw = Sw.multiply(lam[:, None]).tocsr()
-        out.H_w += (Sw.T @ lSw).toarray()
+        out.H_w += H_w
         out.eta_w -= Sw.T @ (lam * e)
         if not corr:
             return
