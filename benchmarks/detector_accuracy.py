@@ -27,7 +27,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threa
 import argparse
 import datetime as dt_module
 import json
-import platform
 import shlex
 import sys
 import time
@@ -41,7 +40,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
         sys.path.insert(0, _p)
 
 # Imported after the path set-up just above (benchmarks/ and the repository root).
-from provenance import git_describe
+from provenance import git_describe, machine
 
 from clients.sim_cell.detectors import detect_board, detect_line
 from clients.sim_cell.scene import CellConfig, SimCell
@@ -142,8 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = [run_one(k, args.board_views, args.line_views, args.seed) for k in args.supersample]
     meta = {"command": ("python benchmarks/detector_accuracy.py " + shlex.join(argv)).strip(),
             "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, "
-                       f"Python {platform.python_version()}",
+            "machine": machine(),
             "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
             "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
             "git": git, "runtime_s": time.perf_counter() - t0,

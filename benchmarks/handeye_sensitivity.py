@@ -20,10 +20,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
-import json
 import math
 import os
-import platform
 import shlex
 import sys
 import time
@@ -36,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
-from provenance import git_describe  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
 
 OPENCV_METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 METHODS = OPENCV_METHODS + ("eyesync",)
@@ -433,7 +431,7 @@ def metadata(argv: list[str], args: argparse.Namespace, configs: list[dict], run
     nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {"command": "python benchmarks/handeye_sensitivity.py " + shlex.join(argv),
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, Python {platform.python_version()}",
+            "machine": machine(),
             "nproc": nproc, "jobs": args.jobs, "git": git, "trials": args.trials,
             "grid": {"robots": args.robots, "mu_A_deg": args.mu_a, "delta_B_px": args.delta_b, "eta": args.eta},
             "seed_rule": "1000 * config_index + trial", "estimator_config": dataclasses.asdict(EstimatorConfig()),
@@ -455,9 +453,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"meta": metadata(argv, args, records, time.perf_counter() - t0, git), "configs": records,
               "checks": evaluate_checks(records)}
     report = markdown_report(result)
-    for path, text in ((args.json, json.dumps(result, indent=1)), (args.markdown, report)):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text if text.endswith("\n") else text + "\n")
+    write_results(result, report, args.json, args.markdown)
     print(report)
     return result
 

@@ -1,8 +1,10 @@
-"""Which code a benchmark figure came from: the commit, and whether the tree differed from it."""
+"""Where a benchmark figure came from: the commit (and whether the tree differed from it), the machine."""
 
 from __future__ import annotations
 
 import hashlib
+import json
+import platform
 import subprocess
 from pathlib import Path
 
@@ -25,3 +27,16 @@ def git_describe(repo: Path = REPO) -> str:
     if untracked:
         out += f" + {len(untracked)} untracked file(s)"
     return out
+
+
+def machine() -> str:
+    """Host, architecture, OS release and Python version, one line."""
+    return (f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}")
+
+
+def write_results(result: dict, report: str, json_path: Path, markdown_path: Path) -> None:
+    """The result as JSON and its report as Markdown (folders made as needed)."""
+    for path, text in ((json_path, json.dumps(result, indent=1)), (markdown_path, report)):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text if text.endswith("\n") else text + "\n")

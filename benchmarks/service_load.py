@@ -70,7 +70,6 @@ import argparse
 import datetime as dt_module
 import heapq
 import json
-import platform
 import shlex
 import signal
 import socket
@@ -91,7 +90,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
 
 import zenoh  # noqa: E402
 
-from provenance import git_describe  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine  # noqa: E402 (benchmarks/ is put on the path just above)
 from service.log import read_log  # noqa: E402
 from service.zenoh_io import INPUT_TOPICS, ZenohOptions, key  # noqa: E402
 
@@ -873,8 +872,7 @@ def main(argv: list[str] | None = None) -> dict:
     nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     meta = {"command": "python benchmarks/service_load.py " + shlex.join(argv),
             "date": dt_module.datetime.now(dt_module.timezone.utc).isoformat(timespec="seconds"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, "
-                       f"Python {platform.python_version()}",
+            "machine": machine(),
             "nproc": nproc, "git": git, "runtime_s": time.perf_counter() - t_run,
             "load_average_start": load_start, "load_average_end": os.getloadavg(),
             "log": {**log_info, "generated": args.log is None, "seed": args.seed if args.log is None else None,

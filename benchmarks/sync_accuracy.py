@@ -29,9 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threa
 
 import argparse
 import datetime as dt_module
-import json
 import math
-import platform
 import shlex
 import sys
 import tempfile
@@ -47,7 +45,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from provenance import git_describe  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
 
 DEFAULT_JSON = "benchmarks/results/sync_accuracy.json"
 DEFAULT_MARKDOWN = "docs/sync_accuracy.md"
@@ -458,17 +456,14 @@ def main(argv: list[str] | None = None) -> dict:
     nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     meta = {"command": "python benchmarks/sync_accuracy.py " + shlex.join(argv),
             "date": dt_module.datetime.now(dt_module.timezone.utc).isoformat(timespec="seconds"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, "
-                       f"Python {platform.python_version()}",
+            "machine": machine(),
             "nproc": nproc, "jobs": args.jobs, "git": git, "seeds": args.seeds, "runtime_s": runtime,
             "load_average_start": load_start, "load_average_end": os.getloadavg() if hasattr(os, "getloadavg") else None,
             "mean_solve_s": {name: _mean([c[name]["solve_s"] for c in cases
                                           if name in c and "error" not in c[name]]) for name, _ in METHODS}}
     result = {"meta": meta, "checks": evaluate_checks(scenarios), "scenarios": scenarios, "cases": cases}
     report = markdown_report(result)
-    for path, text in ((args.json, json.dumps(result, indent=1)), (args.markdown, report)):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text if text.endswith("\n") else text + "\n")
+    write_results(result, report, args.json, args.markdown)
     print(report)
     return result
 
