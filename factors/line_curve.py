@@ -93,6 +93,49 @@ class ReferenceCurve:
     def length(self) -> float:
         return float(self.s[-1])
 
+    def continued(self, at_end: bool, length: float, lateral=None) -> tuple["ReferenceCurve", int]:
+        """The reference continued past one end, at least ``length`` m further. Returns ``(curve, shift)``.
+
+        The continuation leaves the end along its tangent ``T`` (outward) and bends by ``lateral(t)``
+        (m, along ``T`` rotated +90 deg, a function of the distance ``t`` along ``T``; zero with zero slope
+        at ``t = 0``, so the reference stays smooth), resampled every reference step of arc length.
+        The spline keeps its knots, so the old coefficients keep their meaning: coefficient ``i`` of this
+        curve is coefficient ``i + shift`` of the new one, and arc lengths move by ``shift * knot_spacing``
+        (a continuation before the start is a whole number of knot spans long; ``shift`` is 0 at the end).
+        """
+        step = float(self.s[1] - self.s[0])
+        per_knot = int(round(self.knot_spacing / step))
+        if abs(per_knot * step - self.knot_spacing) > 1e-9:
+            raise EyesyncError("the knot spacing is not a whole number of reference steps")
+        knots = max(int(np.ceil(length / self.knot_spacing)), 1)
+        n = knots * per_knot
+        i = -1 if at_end else 0
+        T = self.tangent[i] * (1.0 if at_end else -1.0)
+        N = np.array([-T[1], T[0]])
+        # Fine samples of the arc, resampled at whole steps of its arc length (the spline's s is arc length).
+        t = np.linspace(0.0, 2.0 * n * step, 16 * n + 1)
+        y = np.zeros_like(t) if lateral is None else np.asarray(lateral(t), dtype=float)
+        fine = self.xy[i] + t[:, None] * T + y[:, None] * N
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
+        sn = step * np.arange(0, n + 1)
+        if arc[-1] < sn[-1]:
+            raise EyesyncError("the reference continuation bends too much")
+        xy = np.column_stack([np.interp(sn, arc, fine[:, 0]), np.interp(sn, arc, fine[:, 1])])
+        tan = np.gradient(xy, axis=0)
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+        xy, tan = xy[1:], tan[1:]
+        if at_end:
+            xy, tan, shift = np.vstack([self.xy, xy]), np.vstack([self.tangent, tan]), 0
+            n_coef = max(self.n_coefficients, int(np.ceil(step * (len(xy) - 1) / self.knot_spacing)) + 3)
+        else:
+            xy, tan, shift = np.vstack([xy[::-1], self.xy]), np.vstack([-tan[::-1], self.tangent]), knots
+            n_coef = self.n_coefficients + knots
+        s = step * np.arange(len(xy))
+        seg = np.diff(xy, axis=0)
+        seg_t = seg / np.linalg.norm(seg, axis=1, keepdims=True)
+        nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
+        return ReferenceCurve(xy, s, tan, nrm, self.knot_spacing, n_coef, cKDTree(xy), seg_t), shift
+
     def offset_polyline(self, coefs: np.ndarray) -> np.ndarray:
         """The modelled curve ``r(s) + n(s) w(s)`` at the reference's vertices, (M, 2)."""
         idx, B, _ = self.basis(self.s)
@@ -112,19 +155,20 @@ class ReferenceCurve:
         # Segment i holds the foot: a few tangent steps from the guess (vertices evenly spaced),
         # so the result does not depend on where the guess came from.
         step, n_seg = self.s[1], len(self.s) - 1
-        i = np.clip((s_guess / step).astype(int), 0, n_seg - 1)
+        # (np.minimum/np.maximum, not np.clip: its Python wrapper costs ~15 us a call, per live frame.)
+        i = np.minimum(np.maximum((s_guess / step).astype(int), 0), n_seg - 1)
         for _ in range(3):
             ds = np.einsum("ij,ij->i", p2 - self.xy[i], self.seg_tangent[i])
-            i = np.clip(((self.s[i] + ds) / step).astype(int), 0, n_seg - 1)
+            i = np.minimum(np.maximum(((self.s[i] + ds) / step).astype(int), 0), n_seg - 1)
         t = self.seg_tangent[i]
         ds = np.einsum("ij,ij->i", p2 - self.xy[i], t)
-        s = np.clip(self.s[i] + ds, 0.0, self.s[-1])
+        s = np.minimum(np.maximum(self.s[i] + ds, 0.0), self.s[-1])
         return s, self.xy[i] + t * (s - self.s[i])[:, None], t, np.column_stack([-t[:, 1], t[:, 0]])
 
     def basis(self, s: np.ndarray):
         """Uniform cubic B-spline: coefficient indices (N, 4), weights (N, 4), d weights / ds (N, 4)."""
         u = s / self.knot_spacing
-        k = np.clip(np.floor(u).astype(int), 0, self.n_coefficients - 4)
+        k = np.minimum(np.maximum(np.floor(u).astype(int), 0), self.n_coefficients - 4)
         x = u - k
         x2, x3 = x * x, x * x * x
         B = np.column_stack([(1 - x) ** 3, 3 * x3 - 6 * x2 + 4, -3 * x3 + 3 * x2 + 3 * x + 1, x3]) / 6.0
@@ -237,5 +281,7 @@ def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, thre
         b = np.add.reduceat((w * u)[:, None] * A, starts, axis=0)
         coef = np.linalg.solve(N, b[:, :, None])[:, :, 0]
         r = u - np.einsum("pi,pi->p", A, coef[image])
-        w = 1.0 / (1.0 + (r / scale_px) ** 2)
+        w_prev, w = w, 1.0 / (1.0 + (r / scale_px) ** 2)
+        if np.max(np.abs(w - w_prev)) < 1e-4:  # converged (a clean frame: after two or three)
+            break
     return (np.abs(r) > threshold_px) & (counts[image] >= degree + 3)

@@ -127,7 +127,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
                    plane: PlaneFrame, curve: ReferenceCurve, X: np.ndarray, dt: float, dz: float, da: float,
                    c: np.ndarray | None, coefs: np.ndarray, pixel_sigma: float = 1.0, robust: str = "none",
                    robust_k: float = 3.0, jacobians: bool = False, s_guess: np.ndarray | None = None,
-                   theta: np.ndarray | None = None) -> LineEvaluation:
+                   theta: np.ndarray | None = None, flange: tuple | None = None) -> LineEvaluation:
     """Evaluate all line points.
 
     Parameters
@@ -149,8 +149,13 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
         Foot-point arc lengths of a previous evaluation (skips the KD-tree search).
     theta : ndarray, optional
         Intrinsics; with ``images.drays_dtheta`` the rays follow them and ``J_cal`` gets their columns.
+    flange : tuple, optional
+        ``exposure_flange_poses`` of the images at this ``dt`` and ``c``, when the caller has it already
+        (the live fold reconstructs the points first at the same state).
     """
-    T_bf, V, J_c, J_q, w2 = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c)
+    if flange is None:
+        flange = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c)
+    T_bf, V, J_c, J_q, w2 = flange
     XR = X @ rot_z(da)
     T_cam = T_bf @ XR  # (M, 4, 4)
     img, rays, n = images.image, images.rays, plane.normal

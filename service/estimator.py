@@ -230,7 +230,9 @@ class Estimator:
         res = solve_two_stage(graph, values, data.block, self.config.coarse_images)
         self.last_line_anchor = LineAnchor.from_solution(data.block, res.values, res.marginals, theta,
                                                          spec.camera.skew,
-                                                         max(self.config.line.outlier_px, 8 * spec.pixel_sigma))
+                                                         max(self.config.line.outlier_px, 8 * spec.pixel_sigma),
+                                                         self.config.line.offset_prior_sigma,
+                                                         self.config.line.smoothness_sigma)
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         if self.config.max_line_frames is not None and len(self.lines) > self.config.max_line_frames:

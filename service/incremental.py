@@ -32,7 +32,8 @@ import scipy.linalg
 from service.dense_solver import covariance
 from service.estimate import hand_eye_covariance_flange
 from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY
-from service.line_problem import line_images_at
+from factors.errors import EyesyncError
+from service.line_problem import line_images_from, line_points_at
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
 
@@ -40,6 +41,14 @@ from service.messages import LineDetection
 # past its ends, so their residuals would be wrong.
 _END_MARGIN = 2e-3
 _MIN_POINTS = 5  # points a frame needs inside the reference to be folded in
+# Frames on line past an end of the reference (the first pass along a cable) continue it live:
+_MIN_CONTINUE = 8  # points past the end needed
+_MAX_GAP = 0.01  # m: points farther from the end than this are another piece of line, joined across the gap
+_MAX_JOIN = 0.5  # m: line farther ahead than this waits for the batch solve
+_PIECE = 0.05  # m of data one continuation follows at most (a quadratic in the end's frame)
+_PAD = 0.01  # m the continuation reaches past its farthest point
+_BLEND = 0.015  # m over which it turns from the end's tangent onto the points
+_MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then frames wait for one)
 
 
 @dataclass
@@ -56,10 +65,13 @@ class LineAnchor:
     theta: np.ndarray  # intrinsics the rays are undistorted with
     skew: float
     outlier_px: float
+    offset_prior_sigma: float = 0.01  # m: the batch solve's priors on the curve (LineConfig), for added coefficients
+    smoothness_sigma: float = 1e-3
 
     @classmethod
     def from_solution(cls, block, values: gtsam.Values, marginals, theta: np.ndarray, skew: float,
-                      outlier_px: float) -> "LineAnchor":
+                      outlier_px: float, offset_prior_sigma: float = 0.01,
+                      smoothness_sigma: float = 1e-3) -> "LineAnchor":
         keys = ([X_KEY, DT_KEY, DZ_KEY, DA_KEY] + ([OFFSETS_KEY] if block.has_c else [])
                 + ([INTRINSICS_KEY] if block.n_theta else []) + [COEF_KEY])
         sl = marginals.layout.slices
@@ -67,7 +79,8 @@ class LineAnchor:
         C = marginals.cov[np.ix_(idx, idx)]
         info = covariance(0.5 * (C + C.T))  # the inverse, by the same scaled Cholesky
         system = dataclasses.replace(block.system, images=None, joints=None, freeze_weights=False)
-        return cls(system, block.state(values), 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px)
+        return cls(system, block.state(values), 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px,
+                   offset_prior_sigma, smoothness_sigma)
 
     @property
     def n_cal(self) -> int:
@@ -83,14 +96,27 @@ class FrameFold:
 
 
 class IncrementalLine:
-    """Running normal equations of the frames since ``anchor``; ``estimate()`` gives the live answer."""
+    """Running normal equations of the frames since ``anchor``; ``estimate()`` gives the live answer.
+
+    Variables: ``[X, dt, dz, da, c, theta]`` (the anchor's calibration) and the coefficients of
+    ``self.curve``: the anchor's reference, continued live past its ends as new line comes into view
+    (``ReferenceCurve.continued``; the added coefficients get the batch solve's priors).
+    """
 
     def __init__(self, anchor: LineAnchor):
         self.anchor = anchor
+        self.curve = anchor.system.curve
+        self.coefs = np.array(anchor.state.coefs, dtype=float)  # linearization point of the coefficients
+        self.info = anchor.info.copy()  # prior information: the anchor's and the added coefficients' priors
         n = len(anchor.info)
         self.H = np.zeros((n, n))
         self.eta = np.zeros(n)
         self.frames = 0
+        self.added_coefs = 0
+
+    @property
+    def n_cal(self) -> int:
+        return self.anchor.n_cal
 
     def fold(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold:
         """Linearize ``dets`` at the anchor and add them. ``joints`` must cover each ``stamp + dt``."""
@@ -98,20 +124,26 @@ class IncrementalLine:
         st = a.state
         system = dataclasses.replace(a.system, images=None, joints=joints)
         theta = st.theta if st.theta is not None else a.theta
-        images, s = line_images_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px,
-                                   refine_intrinsics=st.theta is not None)
+        pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
+        p2 = system.plane.to_2d(pts.p)
+        foot = None if self._continue_reference(p2) else self._foot
+        system.curve = self.curve
+        images, foot = line_images_from(pts, system.plane, self.curve, theta, a.skew,
+                                        refine_intrinsics=st.theta is not None, foot=foot)
+        s = foot[0]
         # Points whose foot falls at an end of the reference are dropped (their residual would be
         # measured to the clipped end point); a frame left with too few points waits for a batch solve.
-        inside = (s >= _END_MARGIN) & (s <= a.system.curve.length - _END_MARGIN)
+        inside = (s >= _END_MARGIN) & (s <= self.curve.length - _END_MARGIN)
         counts = np.bincount(images.image[inside], minlength=images.n_images)
         keep = np.flatnonzero(counts >= _MIN_POINTS)
         if len(keep) == 0:
             return FrameFold(0, len(dets))
-        pts = inside & np.isin(images.image, keep)
-        system.images = images.points(pts, keep)
-        system.seed_foot_points(s[pts])  # found above: the evaluation needs no KD-tree search
-        ln = system.evaluate(st, jacobians=True)
-        c = a.n_cal
+        sel = inside & np.isin(images.image, keep)
+        system.images = images.points(sel, keep)
+        system.seed_foot_points(s[sel])  # found above: the evaluation needs no KD-tree search
+        ln = system.evaluate(dataclasses.replace(st, coefs=self.coefs), jacobians=True,
+                             flange=tuple(x[keep] for x in pts.flange))
+        c = self.n_cal
         self.H[:c, :c] += ln.H_cal
         self.H[:c, c:] += ln.H_cal_w
         self.H[c:, :c] += ln.H_cal_w.T
@@ -121,18 +153,112 @@ class IncrementalLine:
         self.frames += len(keep)
         return FrameFold(len(keep), len(dets) - len(keep))
 
+    def _continue_reference(self, p2: np.ndarray) -> bool:
+        """Continue the reference past its ends where points (P, 2) lie beyond them. True if it changed.
+
+        Sets ``self._foot`` (the foot points on the final curve) when it did not change.
+        """
+        changed = False
+        for _ in range(20):
+            foot = self.curve.foot(p2)
+            s, L = foot[0], self.curve.length
+            grown = False
+            for at_end, past in ((True, s >= L - _END_MARGIN), (False, s <= _END_MARGIN)):
+                if past.sum() >= _MIN_CONTINUE and self._continue_at(at_end, p2[past]):
+                    grown = changed = True
+                    break  # the foot points moved: look again
+            if not grown:
+                break
+        self._foot = foot
+        return changed
+
+    def _continue_at(self, at_end: bool, p2: np.ndarray) -> bool:
+        """Continue the reference past one end towards points (P, 2) beyond it (False: they are not its continuation)."""
+        i = -1 if at_end else 0
+        T = self.curve.tangent[i] * (1.0 if at_end else -1.0)  # outward
+        d = p2 - self.curve.xy[i]
+        t, y = d @ T, d @ np.array([-T[1], T[0]])
+        near = int(np.argmin(t))
+        gap = max(float(t[near]), 0.0)
+        if gap > _MAX_JOIN or abs(y[near]) > _MAX_GAP + 0.3 * gap:
+            return False  # not ahead of this end
+        use = (t > -_END_MARGIN) & (t < gap + _PIECE)
+        if use.sum() < _MIN_CONTINUE or t[use].max() <= _END_MARGIN:
+            return False
+        span = np.ptp(t[use])
+        if gap <= _MAX_GAP:
+            # The line goes on from the end: a quadratic through the points in the end's frame, turned onto
+            # the end's tangent over _BLEND (C1 at t = 0).
+            poly = np.polynomial.Polynomial.fit(t[use], y[use], 2 if span > 0.01 else 1 if span > 0.003 else 0)
+            y0 = float(poly(0.0))
+            dy0 = float(poly.deriv()(0.0)) if poly.degree() > 0 else 0.0
+
+            def lateral(tt):
+                x = np.minimum(tt / _BLEND, 1.0)
+                return poly(tt) - (y0 + dy0 * tt) * (1.0 - 3.0 * x**2 + 2.0 * x**3)
+        else:
+            # Another piece of line ahead (the following started away from where the test motion was): joined
+            # across the gap as the batch reference joins pieces, onto the straight line through its points.
+            poly = np.polynomial.Polynomial.fit(t[use], y[use], 1 if span > 0.003 else 0)
+
+            def lateral(tt):
+                x = np.minimum(tt / gap, 1.0)
+                return poly(tt) * (3.0 * x**2 - 2.0 * x**3)
+
+        try:
+            curve, shift = self.curve.continued(at_end, float(t[use].max()) + _PAD, lateral)
+        except EyesyncError:
+            return False
+        added = curve.n_coefficients - self.curve.n_coefficients
+        if self.added_coefs + added > _MAX_NEW_COEFS:
+            return False
+        self._grow(curve, shift)
+        self.added_coefs += added
+        return True
+
+    def _grow(self, curve, shift: int) -> None:
+        """Re-index the normal equations for ``curve`` (old coefficient i is its i + shift), add the new ones' priors."""
+        c, K0, K = self.n_cal, self.curve.n_coefficients, curve.n_coefficients
+        old = np.concatenate([np.arange(c), c + shift + np.arange(K0)])
+        n = c + K
+        info, H, eta = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
+        info[np.ix_(old, old)], H[np.ix_(old, old)], eta[old] = self.info, self.H, self.eta
+        w = np.zeros(K)
+        w[shift:shift + K0] = self.coefs
+        # The new coefficients start on the straight continuation of the old ones (a line is exact for the
+        # spline: the smoothness prior is at rest there).
+        slope_end = self.coefs[-1] - self.coefs[-2] if K0 > 1 else 0.0
+        slope_start = self.coefs[1] - self.coefs[0] if K0 > 1 else 0.0
+        after = np.arange(shift + K0, K)
+        before = np.arange(shift)
+        w[after] = self.coefs[-1] + slope_end * (after - (shift + K0 - 1))
+        w[before] = self.coefs[0] - slope_start * (shift - before)
+        # The batch solve's priors on every coefficient (service/line_problem.py): a weak one on each offset,
+        # one on each second difference; here on those the added coefficients take part in.
+        new = np.concatenate([before, after])
+        cfg = self.anchor
+        info[c + new, c + new] += 1.0 / cfg.offset_prior_sigma**2
+        eta[c + new] -= w[new] / cfg.offset_prior_sigma**2
+        rows = [r for r in range(K - 2) if r < shift or r + 2 >= shift + K0]
+        if rows:
+            D = np.zeros((len(rows), K))
+            for j, r in enumerate(rows):
+                D[j, r:r + 3] = [1.0, -2.0, 1.0]
+            info[c:, c:] += D.T @ D / cfg.smoothness_sigma**2
+            eta[c:] -= D.T @ (D @ w) / cfg.smoothness_sigma**2
+        self.info, self.H, self.eta, self.coefs, self.curve = info, H, eta, w, curve
+
     def step(self) -> np.ndarray:
         """The Gauss-Newton step from the anchor (n,): the anchor is the batch optimum, its gradient zero."""
         if self.frames == 0:
             return np.zeros(len(self.eta))
-        A = self.anchor.info + self.H
+        A = self.info + self.H
         d = np.sqrt(np.diag(A))
         cf = scipy.linalg.cho_factor(A / np.outer(d, d), lower=True, check_finite=False)
         return scipy.linalg.cho_solve(cf, self.eta / d, check_finite=False) / d
 
     def covariance(self) -> np.ndarray:
-        return covariance(self.anchor.info + self.H)
-
+        return covariance(self.info + self.H)
     def estimate(self, anchor_estimate: dict) -> dict:
         """``anchor_estimate`` (the batch solve's Estimate) moved by the frames folded in since."""
         est = dict(anchor_estimate)

@@ -164,7 +164,7 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
 
 
 @dataclass
-class _Points:
+class LinePoints:
     """Line points of some images reconstructed on the nominal plane (dz = da = 0)."""
 
     rays: np.ndarray  # (P, 3) undistorted rays [x, y, 1], camera frame
@@ -175,10 +175,11 @@ class _Points:
     cc: np.ndarray  # (P, 3) camera centre
     depth: np.ndarray  # (P,) m along the optical axis
     bad: np.ndarray  # (P0,) gross outliers dropped, over the points as received
+    flange: tuple  # exposure_flange_poses of the images (T_base_flange (M, 4, 4), V, J_c, J_q, w2)
 
 
 def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndarray, dt: float, theta: np.ndarray,
-                 skew: float, plane: PlaneFrame, outlier_px: float) -> _Points:
+                 skew: float, plane: PlaneFrame, outlier_px: float) -> LinePoints:
     counts = np.array([len(d.points) for d in dets])
     pix = np.concatenate([d.points for d in dets])
     image = np.repeat(np.arange(len(dets)), counts)
@@ -189,14 +190,15 @@ def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndar
     xy = undistort(theta, skew, pix)
     rays = np.column_stack([xy, np.ones(len(xy))])
     stamps = np.array([d.stamp for d in dets])
-    T_cam = exposure_flange_poses(robot, joints[0], joints[1], stamps + dt, params, c)[0] @ X
+    flange = exposure_flange_poses(robot, joints[0], joints[1], stamps + dt, params, c)
+    T_cam = flange[0] @ X
     R, cc = T_cam[image, :3, :3], T_cam[image, :3, 3]
     p = reconstruct(R, cc, rays, plane, 0.0)
     depth = np.einsum("pi,pi->p", p - cc, R[:, :, 2])
-    return _Points(rays, image, stamps, p, R, cc, depth, bad)
+    return LinePoints(rays, image, stamps, p, R, cc, depth, bad, flange)
 
 
-def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: _Points,
+def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: LinePoints,
                       foot: tuple | None = None) -> np.ndarray:
     """(P,) px per metre across the curve at each point: the fixed scale of its residual.
 
@@ -214,17 +216,21 @@ def _ray_jacobian(theta: np.ndarray, skew: float, rays: np.ndarray) -> tuple[np.
     return undistort_jacobian(theta, skew, rays[:, :2]), np.array(theta, dtype=float)
 
 
-def line_images_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray, dt: float, c: np.ndarray | None,
-                   theta: np.ndarray, skew: float, outlier_px: float,
-                   refine_intrinsics: bool = False) -> tuple[LineImages, np.ndarray]:
-    """More images for an existing ``system`` (its curve, plane, robot): ``(images, foot arc lengths (P,))``.
+def line_points_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray, dt: float, c: np.ndarray | None,
+                   theta: np.ndarray, skew: float, outlier_px: float) -> LinePoints:
+    """New frames' points reconstructed on the nominal plane with an existing ``system``'s robot at a solved state."""
+    return _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
+                        outlier_px)
 
-    Used by the live service to fold in new frames at a solved state. The arc lengths tell the caller
-    which points fall outside the reference curve (they wait for the next batch solve).
+
+def line_images_from(pts: LinePoints, plane: PlaneFrame, curve: ReferenceCurve, theta: np.ndarray, skew: float,
+                     refine_intrinsics: bool = False, foot: tuple | None = None) -> tuple[LineImages, tuple]:
+    """``LineImages`` of reconstructed points for ``curve``, and the foot points ``(s, r, t, n)`` on it.
+
+    Used by the live service to fold in new frames at a solved state. The arc lengths ``s`` tell the
+    caller which points fall outside the reference curve. ``foot``: ``curve.foot`` of the points, if known.
     """
-    pts = _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
-                       outlier_px)
-    foot = system.curve.foot(system.plane.to_2d(pts.p))
+    foot = foot or curve.foot(plane.to_2d(pts.p))
     extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
-    k_px = _pixels_per_metre(theta, system.plane, system.curve, pts, foot)
-    return LineImages(pts.rays, pts.image, pts.stamps, k_px, *extra), foot[0]
+    k_px = _pixels_per_metre(theta, plane, curve, pts, foot)
+    return LineImages(pts.rays, pts.image, pts.stamps, k_px, *extra), foot

@@ -89,8 +89,13 @@ class LineSystem:
         """Recompute the joint-noise covariances at the next evaluation's state."""
         self._noise.clear()
 
-    def evaluate(self, st: LineState, jacobians: bool = True) -> LineNormal:
-        """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``."""
+    def evaluate(self, st: LineState, jacobians: bool = True, flange: tuple | None = None) -> LineNormal:
+        """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``.
+
+        ``flange``: the images' ``exposure_flange_poses`` at ``st`` when known (one chunk only).
+        """
+        if flange is not None and self.images.n_images > self.chunk_images:
+            raise ValueError("precomputed flange poses are for a system of one chunk")
         K = self.curve.n_coefficients
         n_cal = st.n_cal
         out = LineNormal(0.0)
@@ -101,7 +106,7 @@ class LineSystem:
             imgs = self.images.chunk(a, min(a + self.chunk_images, self.images.n_images))
             ev = line_residuals(imgs, self.joints, self.robot, self.params, self.plane, self.curve, st.X, st.dt,
                                 st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
-                                jacobians=True, s_guess=self._s_cache.get(a), theta=st.theta)
+                                jacobians=True, s_guess=self._s_cache.get(a), theta=st.theta, flange=flange)
             self._s_cache[a] = ev.s
             if a not in self._noise:
                 self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, ev.robust_w)

@@ -51,6 +51,31 @@ def test_folded_frames_match_the_batch_solve_within_a_tenth_sigma(two_lap_log):
     assert np.all(np.abs(dX) < 0.1 * np.array(batch["hand_eye_sigma"]["trans"]) + 1e-6)
 
 
+def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once():
+    """First pass along the cable: the anchor's reference covers only the test motion's stretch; the frames
+    beyond (after a gap: the following starts at the far end) are folded in without waiting for a batch solve."""
+    log = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
+    lines = [i for i, (t, _, _) in enumerate(log) if t == "camera/line"]
+    cut = lines[len(lines) // 2]
+    anchor_est = _estimator(log[:cut])
+    first = anchor_est.solve()
+    live = IncrementalLine(anchor_est.last_line_anchor)
+    assert live.curve.length < 0.2  # the anchor saw a short stretch of the line only
+    full = _estimator(log)
+    joints = (full.joints.stamps, full.joints.positions)
+    used = [live.fold([parse(t, json.dumps(p).encode())], joints).used for t, _, p in log[cut:] if t == "camera/line"]
+    assert sum(used) == len(used)  # every frame, none waits for a batch solve
+    assert live.curve.length > 0.55 and live.added_coefs > 10
+    got, batch = live.estimate(first), full.solve()
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        assert abs(got[name]["value"] - batch[name]["value"]) < 2.5 * batch[name]["sigma"], name
+    # The anchor's da was 8 sigma off the batch answer on the whole line; the live one is within 1.
+    assert abs(first["rotation_error"]["value"] - batch["rotation_error"]["value"]) > 5 * batch["rotation_error"]["sigma"]
+    assert abs(got["rotation_error"]["value"] - batch["rotation_error"]["value"]) < batch["rotation_error"]["sigma"]
+    dX = np.array(got["T_flange_camera"])[:3, 3] - np.array(batch["T_flange_camera"])[:3, 3]
+    assert np.all(np.abs(dX) < 3 * np.array(batch["hand_eye_sigma"]["trans"]))
+
+
 def test_joint_window_stays_bounded_and_sorted():
     w = JointWindow(capacity=100)
     for k in range(1000):

@@ -161,3 +161,33 @@ def test_intrinsics_columns_match_numerical_derivative(scene):
         t2[j] -= h
         num = (ev(t1).e - ev(t2).e) / (2 * h)
         np.testing.assert_allclose(e0.J_cal[:, n_cal + j], num, rtol=1e-4, atol=1e-4 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("at_end", [True, False])
+def test_continued_reference_keeps_the_old_coefficients_meaning(at_end):
+    """A reference continued past an end (live, on new line): old points keep their basis, shifted by whole knots."""
+    u = np.linspace(0.0, 0.3, 200)
+    curve = ReferenceCurve.from_polyline(np.column_stack([u, 0.05 * np.sin(4 * u)]))
+    bend = lambda t: 2.0 * t**2  # noqa: E731 - a 0.25-m radius, zero with zero slope at the end
+    longer, shift = curve.continued(at_end, 0.045, bend)
+    assert longer.length >= curve.length + 0.045 - 1e-9
+    assert shift == (0 if at_end else 3)  # 0.045 m before the start: three whole 2-cm knot spans
+    # The old vertices, their tangents and arc lengths (moved by the shift) are unchanged ...
+    old = slice(0, len(curve.s)) if at_end else slice(len(longer.s) - len(curve.s), None)
+    np.testing.assert_allclose(longer.xy[old], curve.xy, atol=1e-15)
+    np.testing.assert_allclose(longer.s[old] - shift * curve.knot_spacing, curve.s, atol=1e-12)
+    # ... so are the basis functions of points on the old part, with indices moved by the shift.
+    s = np.linspace(0.001, curve.length - 0.001, 50)
+    i0, B0, _ = curve.basis(s)
+    i1, B1, _ = longer.basis(s + shift * curve.knot_spacing)
+    np.testing.assert_array_equal(i1, i0 + shift)
+    np.testing.assert_allclose(B1, B0, atol=1e-12)
+    # The continuation is smooth, evenly spaced in arc length, and follows the bend asked for.
+    seg = np.linalg.norm(np.diff(longer.xy, axis=0), axis=1)
+    np.testing.assert_allclose(seg, curve.s[1], rtol=2e-3)
+    assert np.max(np.abs(np.diff(np.arctan2(longer.tangent[:, 1], longer.tangent[:, 0])))) < 0.01
+    i = -1 if at_end else 0
+    T = curve.tangent[i] * (1 if at_end else -1)
+    far = longer.xy[i] - curve.xy[i]
+    t = far @ T
+    assert far @ np.array([-T[1], T[0]]) == pytest.approx(bend(t), rel=0.02)
