@@ -159,6 +159,10 @@ class Robot:
 
     def dh_jacobian_batch(self, q: np.ndarray, delta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``dh_jacobian`` for many joint vectors: ``T`` (M, 4, 4) and ``J`` (M, 6, 24)."""
+        if len(q) == 1:  # one live frame: the per-pose code is 3x faster than the batched one's overhead
+            robot = self if delta is None or not np.any(delta) else self.with_dh_corrections(delta)
+            T, J = robot.dh_jacobian(np.asarray(q, dtype=float)[0])
+            return T[None], J[None]
         Ts = self.link_transforms_batch(q, delta)
         M = len(Ts)
         R, p = Ts[:, 5, :3, :3], Ts[:, 5, :3, 3]

@@ -61,7 +61,7 @@ class ReferenceCurve:
     normal: np.ndarray  # (M, 2) unit, tangent rotated +90 deg
     knot_spacing: float
     n_coefficients: int
-    _tree: cKDTree
+    _tree: cKDTree | None  # of the vertices, built at the first search that needs it (``tree``)
     seg_tangent: np.ndarray  # (M - 1, 2) unit tangent of each segment
 
     @classmethod
@@ -87,11 +87,17 @@ class ReferenceCurve:
         n_coef = n_coefficients or int(np.ceil(s[-1] / knot_spacing)) + 3
         seg = np.diff(dense, axis=0)
         seg_t = seg / np.linalg.norm(seg, axis=1, keepdims=True)
-        return cls(dense, s, t, n, knot_spacing, n_coef, cKDTree(dense), seg_t)
+        return cls(dense, s, t, n, knot_spacing, n_coef, None, seg_t)
 
     @property
     def length(self) -> float:
         return float(self.s[-1])
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:  # lazily: a curve continued live is searched from known arc lengths only
+            object.__setattr__(self, "_tree", cKDTree(self.xy))
+        return self._tree
 
     def continued(self, at_end: bool, length: float, lateral=None) -> tuple["ReferenceCurve", int]:
         """The reference continued past one end, at least ``length`` m further. Returns ``(curve, shift)``.
@@ -131,10 +137,15 @@ class ReferenceCurve:
             xy, tan, shift = np.vstack([xy[::-1], self.xy]), np.vstack([-tan[::-1], self.tangent]), knots
             n_coef = self.n_coefficients + knots
         s = step * np.arange(len(xy))
-        seg = np.diff(xy, axis=0)
-        seg_t = seg / np.linalg.norm(seg, axis=1, keepdims=True)
+        # Segment tangents: the old ones, and those of the new vertices with the one joining them.
+        if at_end:
+            seg = np.diff(xy[len(self.xy) - 1:], axis=0)
+            seg_t = np.vstack([self.seg_tangent, seg / np.linalg.norm(seg, axis=1, keepdims=True)])
+        else:
+            seg = np.diff(xy[:n + 1], axis=0)
+            seg_t = np.vstack([seg / np.linalg.norm(seg, axis=1, keepdims=True), self.seg_tangent])
         nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
-        return ReferenceCurve(xy, s, tan, nrm, self.knot_spacing, n_coef, cKDTree(xy), seg_t), shift
+        return ReferenceCurve(xy, s, tan, nrm, self.knot_spacing, n_coef, None, seg_t), shift
 
     def offset_polyline(self, coefs: np.ndarray) -> np.ndarray:
         """The modelled curve ``r(s) + n(s) w(s)`` at the reference's vertices, (M, 2)."""
@@ -149,7 +160,7 @@ class ReferenceCurve:
         ``s_guess`` (N,), the arc lengths of a previous call, no KD-tree query is needed.
         """
         if s_guess is None:
-            _, i = self._tree.query(p2)
+            _, i = self.tree.query(p2)
             i = np.minimum(i, len(self.s) - 2)
             s_guess = self.s[i]
         # Segment i holds the foot: a few tangent steps from the guess (vertices evenly spaced),

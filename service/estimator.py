@@ -17,7 +17,7 @@ import numpy as np
 from factors.board_factor import board_residual
 from factors.errors import EyesyncError
 from service.estimate import make_estimate
-from factors.line_curve import ReferenceCurve
+from factors.line_curve import PlaneFrame, ReferenceCurve
 from service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
                            ProblemSpec, build_board_problem, flange_key)
 from service.joint_buffer import JointBuffer
@@ -27,6 +27,7 @@ from service.dense_solver import levenberg_marquardt_dense
 from service.incremental import LineAnchor
 from service.line_summary import LineSummary, summarize_images
 from service.line_problem import LineConfig, build_line_data
+from service.line_system import LineState, LineSystem
 from service.solver import levenberg_marquardt, marginals
 
 log = logging.getLogger(__name__)
@@ -176,6 +177,8 @@ class Estimator:
             stats_extra.update(more)
         else:
             cov = marginals(problem.graph, values)
+            if solvable and not moving:
+                self.last_line_anchor = self._board_anchor(spec, problem, values, cov)
         rms = reprojection_rms(spec, views, values)
         self.last_solution = (spec, views, values)
         stats = {
@@ -196,6 +199,27 @@ class Estimator:
         }
         stamp = float(self.joints.stamps[-1]) if len(self.joints) else (views[-1].stamp if views else 0.0)
         return make_estimate(spec, problem, values, cov, stats, stamp, self.config.undetermined_ratio)
+
+    def _board_anchor(self, spec: ProblemSpec, problem, values: gtsam.Values, cov) -> LineAnchor | None:
+        """The live service's anchor before line data: the board solution with dt, dz, da at their priors."""
+        cfg = self.config.line
+        spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma))
+        c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
+        line_spec, params, c = line_robot(spec, problem.kinematic_params, c, self.config.line_kinematics)
+        if c is not None:  # the line rows would re-estimate DH corrections ("joint"): no live start for that
+            return None
+        refine = values.exists(INTRINSICS_KEY)
+        theta = values.atVector(INTRINSICS_KEY) if refine else spec.camera.theta
+        X = values.atPose3(X_KEY).matrix()
+        keys = [X_KEY] + [INTRINSICS_KEY] * refine
+        system = LineSystem(None, None, line_spec.robot, params, PlaneFrame.from_plane(self.setup.line_plane_normal,
+                            self.setup.line_plane_offset), None, spec.pixel_sigma, spec.joint_sigma,
+                            self.config.robust, self.config.robust_k)
+        state = LineState(X, 0.0, 0.0, 0.0, None, np.zeros(0), theta if refine else None)
+        return LineAnchor.from_board(system, state, cov.jointCovariance(keys),
+                                     (cfg.dt_prior_sigma, cfg.dz_prior_sigma, cfg.da_prior_sigma), theta,
+                                     spec.camera.skew, max(cfg.outlier_px, 8 * spec.pixel_sigma), cfg.knot_spacing,
+                                     cfg.offset_prior_sigma, cfg.smoothness_sigma)
 
     def _solve_with_lines(self, spec: ProblemSpec, problem, moving: list[MovingView], board_values: gtsam.Values):
         """Board solution first (it fixes X and the intrinsics), then everything jointly with the lines.

@@ -18,6 +18,12 @@ that iSAM2 re-eliminates from all of its factors at each update (shared/NOTES.md
 fallback to full relinearization); a running sum of per-frame Hessians is the same algebra in O(1).
 The linearization is refreshed by the next batch solve, which then replaces the anchor; the frames
 that arrived after the batch solve's snapshot are linearized again at the new anchor.
+
+New line (the first pass along a cable, or a piece of it away from what the anchor saw) continues the
+anchor's reference curve live, with new spline coefficients under the batch solve's priors, so those
+frames fold at once too (``IncrementalLine._continue_reference``). Before the first batch solve with line
+data, the anchor is the board solution with dt, dz, da at their priors (``LineAnchor.from_board``) and
+the first frame starts the curve.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from service.dense_solver import covariance
 from service.estimate import hand_eye_covariance_flange
 from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY
 from factors.errors import EyesyncError
+from factors.line_curve import ReferenceCurve
 from service.line_problem import line_images_from, line_points_at
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
@@ -49,6 +56,17 @@ _PIECE = 0.05  # m of data one continuation follows at most (a quadratic in the 
 _PAD = 0.01  # m the continuation reaches past its farthest point
 _BLEND = 0.015  # m over which it turns from the end's tangent onto the points
 _MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then frames wait for one)
+# Frames folded into an anchor without line data (``LineAnchor.from_board``): linearized at dt = dz = da = 0,
+# good for the second or so until the first batch solve with lines; if that does not come, frames wait.
+_MAX_FRAMES_BEFORE_LINE_SOLVE = 250
+
+
+def _polyfit(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
+    """Least-squares ``y ~ a0 + a1 t + a2 t^2`` (t, y in m; ``degree`` 0-2): ``[a0, a1, a2]``, unused ones 0."""
+    a = np.zeros(3)
+    A = np.column_stack([(t / 0.01) ** k for k in range(degree + 1)])  # t in cm: well conditioned
+    a[:degree + 1] = np.linalg.lstsq(A, y, rcond=None)[0] / 0.01 ** np.arange(degree + 1)
+    return a
 
 
 @dataclass
@@ -67,6 +85,7 @@ class LineAnchor:
     outlier_px: float
     offset_prior_sigma: float = 0.01  # m: the batch solve's priors on the curve (LineConfig), for added coefficients
     smoothness_sigma: float = 1e-3
+    knot_spacing: float = 0.02  # m, for a curve started live (``from_board``: ``system.curve`` is None)
 
     @classmethod
     def from_solution(cls, block, values: gtsam.Values, marginals, theta: np.ndarray, skew: float,
@@ -81,6 +100,24 @@ class LineAnchor:
         system = dataclasses.replace(block.system, images=None, joints=None, freeze_weights=False)
         return cls(system, block.state(values), 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px,
                    offset_prior_sigma, smoothness_sigma)
+
+    @classmethod
+    def from_board(cls, system: LineSystem, state: LineState, cov: np.ndarray, prior_sigmas: tuple[float, float, float],
+                   theta: np.ndarray, skew: float, outlier_px: float, knot_spacing: float,
+                   offset_prior_sigma: float, smoothness_sigma: float) -> "LineAnchor":
+        """The anchor before any line solve: the board solution, dt, dz, da at their priors, no curve yet.
+
+        ``cov``: the board solve's marginal covariance over ``[X, theta]`` (theta when refined);
+        ``prior_sigmas``: those of dt, dz, da. The first line frames start the curve (``IncrementalLine``),
+        so they enter the live estimate before the first batch solve that has line data.
+        """
+        n = state.n_cal
+        info = np.zeros((n, n))
+        cal = np.concatenate([np.arange(6), np.arange(n - (len(state.theta) if state.theta is not None else 0), n)])
+        info[np.ix_(cal, cal)] = covariance(0.5 * (cov + cov.T))
+        info[6:9, 6:9] = np.diag(1.0 / np.asarray(prior_sigmas) ** 2)
+        return cls(system, state, 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px, offset_prior_sigma,
+                   smoothness_sigma, knot_spacing)
 
     @property
     def n_cal(self) -> int:
@@ -105,7 +142,7 @@ class IncrementalLine:
 
     def __init__(self, anchor: LineAnchor):
         self.anchor = anchor
-        self.curve = anchor.system.curve
+        self.curve = anchor.system.curve  # None before the first line solve: the first frame starts one
         self.coefs = np.array(anchor.state.coefs, dtype=float)  # linearization point of the coefficients
         self.info = anchor.info.copy()  # prior information: the anchor's and the added coefficients' priors
         n = len(anchor.info)
@@ -113,6 +150,7 @@ class IncrementalLine:
         self.eta = np.zeros(n)
         self.frames = 0
         self.added_coefs = 0
+        self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
 
     @property
     def n_cal(self) -> int:
@@ -126,10 +164,14 @@ class IncrementalLine:
         theta = st.theta if st.theta is not None else a.theta
         pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
         p2 = system.plane.to_2d(pts.p)
-        foot = None if self._continue_reference(p2) else self._foot
+        if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
+            return FrameFold(0, len(dets))
+        if self.curve is None and not self._start_reference(p2):
+            return FrameFold(0, len(dets))
+        self._continue_reference(p2)
         system.curve = self.curve
         images, foot = line_images_from(pts, system.plane, self.curve, theta, a.skew,
-                                        refine_intrinsics=st.theta is not None, foot=foot)
+                                        refine_intrinsics=st.theta is not None, foot=self._foot)
         s = foot[0]
         # Points whose foot falls at an end of the reference are dropped (their residual would be
         # measured to the clipped end point); a frame left with too few points waits for a batch solve.
@@ -153,27 +195,49 @@ class IncrementalLine:
         self.frames += len(keep)
         return FrameFold(len(keep), len(dets) - len(keep))
 
+    def _start_reference(self, p2: np.ndarray) -> bool:
+        """A first reference through points (P, 2): a quadratic along their main axis (the anchor had no line)."""
+        if len(p2) < _MIN_CONTINUE:
+            return False
+        mean = p2.mean(axis=0)
+        axis = np.linalg.svd(p2 - mean, full_matrices=False)[2][0]
+        normal = np.array([-axis[1], axis[0]])
+        t, y = (p2 - mean) @ axis, (p2 - mean) @ normal
+        if np.ptp(t) < 0.01:
+            return False
+        a = _polyfit(t, y, 2)
+        tt = np.linspace(t.min() - _PAD, t.max() + _PAD, 200)
+        poly = mean + tt[:, None] * axis + (a[0] + a[1] * tt + a[2] * tt * tt)[:, None] * normal
+        self._grow(ReferenceCurve.from_polyline(poly, self.anchor.knot_spacing), 0)
+        return True
+
     def _continue_reference(self, p2: np.ndarray) -> bool:
         """Continue the reference past its ends where points (P, 2) lie beyond them. True if it changed.
 
-        Sets ``self._foot`` (the foot points on the final curve) when it did not change.
+        Leaves ``self._foot``: the points' foot on the final curve (``ReferenceCurve.foot``).
         """
         changed = False
+        s_guess = self._s_last if len(self._s_last) == len(p2) else None
         for _ in range(20):
-            foot = self.curve.foot(p2)
+            foot = self.curve.foot(p2, s_guess)
             s, L = foot[0], self.curve.length
-            grown = False
+            shift = None
             for at_end, past in ((True, s >= L - _END_MARGIN), (False, s <= _END_MARGIN)):
-                if past.sum() >= _MIN_CONTINUE and self._continue_at(at_end, p2[past]):
-                    grown = changed = True
-                    break  # the foot points moved: look again
-            if not grown:
+                if past.sum() >= _MIN_CONTINUE:
+                    shift = self._continue_at(at_end, p2[past])
+                    if shift is not None:
+                        break
+            if shift is None:
                 break
+            changed = True
+            s_guess = s + shift * self.curve.knot_spacing  # the old foot points, on the new curve's arc length
         self._foot = foot
+        self._s_last = s
         return changed
 
     def _continue_at(self, at_end: bool, p2: np.ndarray) -> bool:
-        """Continue the reference past one end towards points (P, 2) beyond it (False: they are not its continuation)."""
+        """Continue the reference past one end towards points (P, 2) beyond it. Returns the coefficient shift
+        (``ReferenceCurve.continued``), or None: they are not its continuation, or too much was added already."""
         i = -1 if at_end else 0
         T = self.curve.tangent[i] * (1.0 if at_end else -1.0)  # outward
         d = p2 - self.curve.xy[i]
@@ -181,44 +245,42 @@ class IncrementalLine:
         near = int(np.argmin(t))
         gap = max(float(t[near]), 0.0)
         if gap > _MAX_JOIN or abs(y[near]) > _MAX_GAP + 0.3 * gap:
-            return False  # not ahead of this end
+            return None  # not ahead of this end
         use = (t > -_END_MARGIN) & (t < gap + _PIECE)
         if use.sum() < _MIN_CONTINUE or t[use].max() <= _END_MARGIN:
-            return False
+            return None
         span = np.ptp(t[use])
         if gap <= _MAX_GAP:
             # The line goes on from the end: a quadratic through the points in the end's frame, turned onto
             # the end's tangent over _BLEND (C1 at t = 0).
-            poly = np.polynomial.Polynomial.fit(t[use], y[use], 2 if span > 0.01 else 1 if span > 0.003 else 0)
-            y0 = float(poly(0.0))
-            dy0 = float(poly.deriv()(0.0)) if poly.degree() > 0 else 0.0
+            a = _polyfit(t[use], y[use], 2 if span > 0.01 else 1 if span > 0.003 else 0)  # [a0, a1, a2]
 
             def lateral(tt):
                 x = np.minimum(tt / _BLEND, 1.0)
-                return poly(tt) - (y0 + dy0 * tt) * (1.0 - 3.0 * x**2 + 2.0 * x**3)
+                return a[0] + a[1] * tt + a[2] * tt * tt - (a[0] + a[1] * tt) * (1.0 - 3.0 * x**2 + 2.0 * x**3)
         else:
             # Another piece of line ahead (the following started away from where the test motion was): joined
             # across the gap as the batch reference joins pieces, onto the straight line through its points.
-            poly = np.polynomial.Polynomial.fit(t[use], y[use], 1 if span > 0.003 else 0)
+            a = _polyfit(t[use], y[use], 1 if span > 0.003 else 0)
 
             def lateral(tt):
                 x = np.minimum(tt / gap, 1.0)
-                return poly(tt) * (3.0 * x**2 - 2.0 * x**3)
+                return (a[0] + a[1] * tt) * (3.0 * x**2 - 2.0 * x**3)
 
         try:
             curve, shift = self.curve.continued(at_end, float(t[use].max()) + _PAD, lateral)
         except EyesyncError:
-            return False
+            return None
         added = curve.n_coefficients - self.curve.n_coefficients
         if self.added_coefs + added > _MAX_NEW_COEFS:
-            return False
+            return None
         self._grow(curve, shift)
         self.added_coefs += added
-        return True
+        return shift
 
     def _grow(self, curve, shift: int) -> None:
         """Re-index the normal equations for ``curve`` (old coefficient i is its i + shift), add the new ones' priors."""
-        c, K0, K = self.n_cal, self.curve.n_coefficients, curve.n_coefficients
+        c, K0, K = self.n_cal, (self.curve.n_coefficients if self.curve is not None else 0), curve.n_coefficients
         old = np.concatenate([np.arange(c), c + shift + np.arange(K0)])
         n = c + K
         info, H, eta = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
@@ -227,12 +289,11 @@ class IncrementalLine:
         w[shift:shift + K0] = self.coefs
         # The new coefficients start on the straight continuation of the old ones (a line is exact for the
         # spline: the smoothness prior is at rest there).
-        slope_end = self.coefs[-1] - self.coefs[-2] if K0 > 1 else 0.0
-        slope_start = self.coefs[1] - self.coefs[0] if K0 > 1 else 0.0
         after = np.arange(shift + K0, K)
         before = np.arange(shift)
-        w[after] = self.coefs[-1] + slope_end * (after - (shift + K0 - 1))
-        w[before] = self.coefs[0] - slope_start * (shift - before)
+        if K0 > 1:
+            w[after] = self.coefs[-1] + (self.coefs[-1] - self.coefs[-2]) * (after - (shift + K0 - 1))
+            w[before] = self.coefs[0] - (self.coefs[1] - self.coefs[0]) * (shift - before)
         # The batch solve's priors on every coefficient (service/line_problem.py): a weak one on each offset,
         # one on each second difference; here on those the added coefficients take part in.
         new = np.concatenate([before, after])

@@ -76,6 +76,29 @@ def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once():
     assert np.all(np.abs(dX) < 3 * np.array(batch["hand_eye_sigma"]["trans"]))
 
 
+def test_frames_before_the_first_line_solve_fold_into_the_board_solution():
+    """Before any batch solve with line data the anchor is the board solution; the first frame starts the curve."""
+    log = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
+    lines = [i for i, (t, _, _) in enumerate(log) if t == "camera/line"]
+    board = _estimator(log[:lines[0]])
+    first = board.solve()
+    anchor = board.last_line_anchor
+    assert anchor is not None and anchor.system.curve is None
+    live = IncrementalLine(anchor)
+    end = lines[59] + 1  # the first 60 frames (1.2 s of test motion); the batch of them is the reference
+    ref = _estimator(log[:end] + [m for m in log[end:] if m[0] == "joint_states"])
+    joints = (ref.joints.stamps, ref.joints.positions)
+    used = [live.fold([parse(t, json.dumps(p).encode())], joints).used for t, _, p in log[lines[0]:end]
+            if t == "camera/line"]
+    assert sum(used) == 60 and live.curve is not None
+    got, batch = live.estimate(first), ref.solve()
+    assert got["time_offset"]["value"] is None  # not determined yet: the batch solve reports it
+    sigma = np.array(batch["hand_eye_sigma"]["trans"])
+    dX = np.array(got["T_flange_camera"])[:3, 3] - np.array(batch["T_flange_camera"])[:3, 3]
+    assert np.all(np.abs(dX) < 0.5 * sigma)
+    assert not np.allclose(got["T_flange_camera"], first["T_flange_camera"], rtol=0, atol=1e-9)  # it moved
+
+
 def test_joint_window_stays_bounded_and_sorted():
     w = JointWindow(capacity=100)
     for k in range(1000):
