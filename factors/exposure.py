@@ -93,7 +93,10 @@ def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half
     first = np.clip(k - half_window + 1, 0, K - n)
     idx = first[:, None] + np.arange(n)[None, :]  # (M, n)
     tau = stamps[idx] - t[:, None]  # (M, n)
-    scale = max(float(np.median(np.diff(stamps))), 1e-6) * half_window
+    # A typical sample step, only to scale tau (the fit does not depend on it): the mean step of the
+    # samples used (np.median of every step of a long buffer cost ~0.1 ms per live frame).
+    used = stamps[idx]
+    scale = max(float(np.mean(used[:, -1] - used[:, 0])) / (n - 1), 1e-6) * half_window
     x = tau / scale
     A = np.stack([x**j for j in range(degree + 1)], axis=2)  # (M, n, d+1)
     # Rows 0 and 1 of (A^T A)^-1 A^T give the value and the slope at tau = 0.

@@ -174,11 +174,11 @@ class Robot:
                 z, o_prev = Ts[:, i - 1, :3, 2], Ts[:, i - 1, :3, 3]
             x, o = Ts[:, i, :3, 0], Ts[:, i, :3, 3]
             W[:, :, 4 * i] = z
-            V[:, :, 4 * i] = _cross_rows(z, p - o_prev)
+            V[:, :, 4 * i] = cross_rows(z, p - o_prev)
             V[:, :, 4 * i + 1] = z
             V[:, :, 4 * i + 2] = x
             W[:, :, 4 * i + 3] = x
-            V[:, :, 4 * i + 3] = _cross_rows(x, p - o)
+            V[:, :, 4 * i + 3] = cross_rows(x, p - o)
         Rt = np.swapaxes(R, 1, 2)
         return Ts[:, 5], np.concatenate([Rt @ W, Rt @ V], axis=1)
 
@@ -210,7 +210,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of (M, 3) arrays (``np.cross``'s axis handling costs ~80 us a call)."""
     out = np.empty_like(b)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factors.exposure import exposure_flange_poses
-from factors.kinematics import Robot
+from factors.kinematics import Robot, cross_rows
 from factors.line_curve import PlaneFrame, ReferenceCurve
 from factors.robust import sqrt_weights
 
@@ -185,10 +185,10 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     g_cam = (np.swapaxes(R, 1, 2) @ g3[:, :, None])[:, :, 0]
     g_d = np.einsum("pi,pi->p", g3, d)
     # Right perturbation [w, v] of T_base_camera: c' = c + R v, ray' = ray + w x ray.
-    dlam_dw = -(lam / n_ray)[:, None] * np.cross(rays, n_cam)
+    dlam_dw = -(lam / n_ray)[:, None] * cross_rows(rays, n_cam)
     dlam_dv = -n_cam / n_ray[:, None]
     de_cam = np.empty((len(e), 6))
-    de_cam[:, :3] = scale * (g_d[:, None] * dlam_dw + lam[:, None] * np.cross(rays, g_cam))
+    de_cam[:, :3] = scale * (g_d[:, None] * dlam_dw + lam[:, None] * cross_rows(rays, g_cam))
     de_cam[:, 3:] = g_cam + scale * g_d[:, None] * dlam_dv
     de_cam *= k[:, None]
     # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
