@@ -517,7 +517,9 @@ def memory_figures(samples: list[tuple], t_from: float, t_published: float, t_to
                    warmup_sim_s: float = 0.0) -> dict:
     """RSS (sample column ``col``) at the start/end/max of [t_from, t_to]; its slope against simulated time
     (MB per simulated hour) while the publisher ran, [t_from, t_published] (while draining, simulated time
-    stands still); the growth from the first sample past ``warmup_sim_s`` simulated seconds to the end."""
+    stands still); the growth after ``warmup_sim_s`` simulated seconds: the median RSS over the last stretch
+    of simulated time against that over the first stretch past the warm-up (and, endpoints, last sample
+    against the first past the warm-up)."""
     win = [s for s in samples if t_from <= s[0] <= t_to]
     if not win:
         return {"start_mb": None, "end_mb": None, "max_mb": None, "growth_mb": None, "slope_mb_per_sim_hour": None}
@@ -527,9 +529,19 @@ def memory_figures(samples: list[tuple], t_from: float, t_published: float, t_to
     slope = (float(np.polyfit(sim_h, [s[col] for s in pub], 1)[0])
              if len(pub) >= 3 and np.ptp(sim_h) > 0 else None)
     warm = next((s[col] for s in win if s[1] >= warmup_sim_s), None)
+    # The level over a stretch of simulated time, not one sample: a batch solve's working set comes and goes
+    # (+-50 MB in the child), and a sample taken inside one is not growth. Median of the samples over the
+    # first `level_sim_s` after the warm-up against that of the last `level_sim_s` published.
+    sim = np.array([s[1] for s in win])
+    level_sim_s = min(300.0, max(0.25 * (sim.max() - warmup_sim_s), 0.0))
+    first = rss[(sim >= warmup_sim_s) & (sim < warmup_sim_s + level_sim_s)]
+    last = rss[sim >= sim.max() - level_sim_s]
+    level_growth = float(np.median(last) - np.median(first)) if len(first) and len(last) else None
     return {"start_mb": float(rss[0]), "end_mb": float(rss[-1]), "max_mb": float(rss.max()),
             "growth_mb": float(rss[-1] - rss[0]), "slope_mb_per_sim_hour": slope,
-            "warmup_sim_s": warmup_sim_s, "growth_after_warmup_mb": None if warm is None else float(rss[-1] - warm),
+            "warmup_sim_s": warmup_sim_s, "growth_after_warmup_mb": level_growth,
+            "level_window_sim_s": level_sim_s,
+            "growth_after_warmup_endpoints_mb": None if warm is None else float(rss[-1] - warm),
             "sim_seconds_covered": float(np.ptp(sim_h) * 3600.0) if len(pub) else 0.0, "n_samples": len(win)}
 
 
@@ -723,11 +735,13 @@ def checks(runs: list[dict], memory_run: dict | None) -> list[dict]:
                     "pass": memory_run["exit_code"] == 0})
         mc = memory_run["memory_with_children"]
         out.append({"check": f"memory: RSS growth of the service with its children after a "
-                             f"{mc['warmup_sim_s']:.0f}-s simulated warm-up < 50 MB"
+                             f"{mc['warmup_sim_s']:.0f}-s simulated warm-up < 50 MB (median over the first and "
+                             f"the last {mc['level_window_sim_s']:.0f} simulated s)"
                              + ("" if hour else " (less than a simulated hour was reached)"),
                     "value_mb": mc["growth_after_warmup_mb"], "growth_from_start_mb": mc["growth_mb"],
                     "slope_mb_per_sim_hour": mc["slope_mb_per_sim_hour"],
                     "main_process_growth_after_warmup_mb": m["growth_after_warmup_mb"],
+                    "endpoints_mb": mc["growth_after_warmup_endpoints_mb"],
                     "pass": mc["growth_after_warmup_mb"] is not None
                     and mc["growth_after_warmup_mb"] < GOALS["memory_growth_mb_per_hour"] and hour})
     return out

@@ -14,6 +14,7 @@ the pipe closes, so it dies with its parent even after a ``kill -9``.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import queue
@@ -40,6 +41,14 @@ class Solved:
     error: str | None = None
 
 
+def _trim_heap() -> None:
+    """Give the solve's freed working set back to the OS (glibc keeps it otherwise: RSS crept up by solves)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def _child(conn: Connection) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     # Background work: on a small machine the live fold (the parent's worker) must win the CPU when both run.
@@ -64,6 +73,7 @@ def _child(conn: Connection) -> None:
             try:
                 est = estimator.solve()
                 conn.send(("solved", received, est, estimator.last_line_anchor, time.perf_counter() - t0))
+                _trim_heap()
             except EyesyncError as err:
                 conn.send(("failed", received, str(err), time.perf_counter() - t0))
             except Exception as err:  # noqa: BLE001 - a solver bug must not end the service; it is reported
