@@ -681,7 +681,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "rss_samples": [(round(w - t0, 3), round(sim, 3), round(r, 2), round(rt, 2)) for w, sim, r, _, rt, _ in samples],
         "status_final": status,
         "exit_code": code, "stop_s": stop_s, "service_stdout": stdout.strip().splitlines()[-3:],
-        "service_stderr_tail": service.stderr_tail() if code != 0 else "",
+        "service_stderr_tail": service.stderr_tail() if code != 0 or drained != "drained" else "",
     })
     return out
 

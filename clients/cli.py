@@ -145,7 +145,8 @@ def _cmd_serve(args) -> int:
     cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
                         log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup,
                         relinearize_period=args.relinearize_period, rotate_bytes=int(args.rotate_mb * 2**20),
-                        batch_line_frames=args.batch_line_frames)
+                        batch_line_frames=args.batch_line_frames,
+                        profile=Path(args.profile) if args.profile else None)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -243,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--rotate-mb", type=float, default=256.0, help="start a new log file after this many MB")
     sv.add_argument("--batch-line-frames", type=int, default=15_000,
                     help="line frames the batch solver keeps before summarizing the oldest (bounded memory)")
+    sv.add_argument("--profile", help="write a cProfile of the worker thread to this file on exit (pstats format)")
     sv.set_defaults(func=_cmd_serve)
 
     qy = sub.add_parser("query", help="print the current estimate of a running service")

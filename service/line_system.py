@@ -83,7 +83,10 @@ class LineSystem:
 
     def seed_foot_points(self, s: np.ndarray) -> None:
         """Foot-point arc lengths (P,) of the images, when known, for the first evaluation's search."""
-        self._s_cache[0] = np.asarray(s)
+        s = np.asarray(s)
+        for a in range(0, self.images.n_images, self.chunk_images):
+            p0, p1 = np.searchsorted(self.images.image, [a, a + self.chunk_images])
+            self._s_cache[a] = s[p0:p1]
 
     def refresh_noise(self) -> None:
         """Recompute the joint-noise covariances at the next evaluation's state."""
@@ -92,10 +95,8 @@ class LineSystem:
     def evaluate(self, st: LineState, jacobians: bool = True, flange: tuple | None = None) -> LineNormal:
         """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``.
 
-        ``flange``: the images' ``exposure_flange_poses`` at ``st`` when known (one chunk only).
+        ``flange``: the images' ``exposure_flange_poses`` at ``st`` when known (arrays over the images).
         """
-        if flange is not None and self.images.n_images > self.chunk_images:
-            raise ValueError("precomputed flange poses are for a system of one chunk")
         K = self.curve.n_coefficients
         n_cal = st.n_cal
         out = LineNormal(0.0)
@@ -103,10 +104,12 @@ class LineSystem:
             out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
                              np.zeros(K))
         for a in range(0, self.images.n_images, self.chunk_images):
-            imgs = self.images.chunk(a, min(a + self.chunk_images, self.images.n_images))
+            b = min(a + self.chunk_images, self.images.n_images)
+            imgs = self.images.chunk(a, b)
             ev = line_residuals(imgs, self.joints, self.robot, self.params, self.plane, self.curve, st.X, st.dt,
                                 st.dz, st.da, st.c, st.coefs, self.pixel_sigma, self.robust, self.robust_k,
-                                jacobians=True, s_guess=self._s_cache.get(a), theta=st.theta, flange=flange)
+                                jacobians=True, s_guess=self._s_cache.get(a), theta=st.theta,
+                                flange=None if flange is None else tuple(x[a:b] for x in flange))
             self._s_cache[a] = ev.s
             if a not in self._noise:
                 self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, ev.robust_w)

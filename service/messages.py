@@ -438,7 +438,13 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 
 def _parse_joint_state(obj: dict) -> JointState:
-    position = _vector(_field(obj, "position", "position"), 6, "position", "[q1, ..., q6]")
+    # 1 kHz of these: six JSON floats (finite: NaN literals are refused by the loader, 1e999 -> inf is not)
+    # skip the general checks; anything else takes them and gets their precise errors.
+    q = obj.get("position")
+    if type(q) is list and len(q) == 6 and all(type(v) is float for v in q) and math.isfinite(sum(q)):
+        position = np.array(q)
+    else:
+        position = _vector(_field(obj, "position", "position"), 6, "position", "[q1, ..., q6]")
     return JointState(_stamp(obj), _seq(obj), _frozen(position))
 
 

@@ -69,6 +69,7 @@ class ServiceConfig:
     # calibration (service/line_summary.py), so its memory and solve time stay bounded. Runs with fewer
     # line frames give exactly the batch command's answer; longer ones are within ~1 sigma of it.
     batch_line_frames: int | None = 15_000
+    profile: Path | None = None  # a cProfile of the worker thread is written here on exit (diagnostics)
 
 
 @dataclass
@@ -90,7 +91,8 @@ class EyesyncService:
         self.setup: Setup | None = None
         self._seqs = {t: SeqWindow() for t in INPUT_TOPICS if t != "setup"}
         self._joints = JointWindow(cfg.joint_window)
-        self._queue: queue.Queue = queue.Queue(cfg.queue_size)
+        # SimpleQueue (C): queue.Queue's locks and conditions cost ~10 us a message at 5 kHz. Bounded by hand.
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards _latest* and the counters read by the status queryable
         self._latest: dict | None = None
@@ -105,6 +107,8 @@ class EyesyncService:
         self._arrival_to_estimate_s: collections.deque = collections.deque(maxlen=20_000)
         self._batch_s: collections.deque = collections.deque(maxlen=1000)
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
+        self._internal_errors: dict[str, int] = {}
+        self._log_errors = 0  # accepted messages that could not be written to the log
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
         self._live: IncrementalLine | None = None
@@ -185,11 +189,11 @@ class EyesyncService:
 
     def _on_sample_for(self, topic: str):
         def on_sample(sample):
-            try:
-                self._queue.put_nowait((topic, sample.payload.to_bytes(), time.time_ns()))
-            except queue.Full:
+            if self._queue.qsize() >= self.cfg.queue_size:
                 with self._lock:
                     self._dropped += 1
+                return
+            self._queue.put((topic, sample.payload.to_bytes(), time.time_ns()))
         return on_sample
 
     def _validate(self, topic: str, payload: bytes):
@@ -214,7 +218,15 @@ class EyesyncService:
             return False
         self._accepted[topic] += 1
         if log_it:
-            self._log(topic, payload, t_ns)
+            try:
+                self._log(topic, payload, t_ns)
+            except OSError as err:  # disk full, folder gone: the message is still used; the error is reported
+                if not self._log_errors:
+                    log.error("cannot write the log (%s); retrying with a new file, further errors only counted", err)
+                self._log_errors += 1
+                with self._lock:
+                    self._last_error = f"log: {err}"
+                self._writer = None
         index = self._relin.forwarded + len(self._outbox)
         self._outbox.append((topic, payload))
         if isinstance(msg, JointState):
@@ -273,39 +285,67 @@ class EyesyncService:
     # -- estimation --------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        last_flush = last_publish = 0.0
+        if self.cfg.profile is None:
+            return self._loop()
+        import cProfile
+
+        prof = cProfile.Profile()
+        try:
+            prof.runcall(self._loop)
+        finally:
+            prof.dump_stats(str(self.cfg.profile))
+
+    def _loop(self) -> None:
+        last_flush = last_publish = last_poll = 0.0
         last_request = -np.inf
         while True:
             stopping = self._stop.is_set()
-            deadline = time.monotonic() + 0.005
             try:
-                item = self._queue.get(timeout=0.01)
-                while item is not None:
-                    self._ingest(*item)
-                    item = self._queue.get_nowait() if time.monotonic() < deadline else None
-            except queue.Empty:
-                pass
-            self._forward()
-            self._fold_ready_frames()
-            got = self._relin.poll()
-            if got is not None:
-                self._take_batch(got)
-            now = time.monotonic()
-            if (self._batch_new_data and not self._relin.busy and self.setup is not None
-                    and now - last_request >= self.cfg.relinearize_period):
-                self._relin.request()
-                self._batch_new_data, last_request = False, now
-            if self._dirty and now - last_publish >= self.cfg.min_period:
-                self._publish()
-                last_publish = now
-            if self._unflushed and now - last_flush >= self.cfg.flush_period:
-                # A kill -9 loses at most the accepted messages of the last flush period.
-                self._writer.flush()
-                self._unflushed = 0
-                last_flush = now
+                deadline = time.monotonic() + 0.005
+                try:
+                    self._ingest(*self._queue.get(timeout=0.01))
+                    while time.monotonic() < deadline:
+                        self._ingest(*self._queue.get_nowait())
+                except queue.Empty:
+                    pass
+                self._forward()
+                self._fold_ready_frames()
+                now = time.monotonic()
+                if now - last_poll >= 0.01:  # each poll is a syscall that gives up the GIL: not on every pass
+                    got, last_poll = self._relin.poll(), now
+                    if got is not None:
+                        self._take_batch(got)
+                if (self._batch_new_data and not self._relin.busy and self.setup is not None
+                        and now - last_request >= self.cfg.relinearize_period):
+                    self._relin.request()
+                    self._batch_new_data, last_request = False, now
+                if self._dirty and now - last_publish >= self.cfg.min_period:
+                    self._publish()
+                    last_publish = now
+                if self._unflushed and self._writer is not None and now - last_flush >= self.cfg.flush_period:
+                    # A kill -9 loses at most the accepted messages of the last flush period.
+                    self._writer.flush()
+                    self._unflushed = 0
+                    last_flush = now
+            except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
+                self._internal_error(err)
             if stopping and self._queue.empty():
                 break
         self._finish()
+
+    def _internal_error(self, err: Exception) -> None:
+        """A bug in a pass of the worker: reported, the live estimate restarts from the last batch solve.
+
+        Nothing received is lost: every accepted message is logged and with the batch solver already.
+        """
+        kind = type(err).__name__
+        if kind not in self._internal_errors:
+            log.exception("internal error in the worker (each kind logged once)")
+        self._internal_errors[kind] = self._internal_errors.get(kind, 0) + 1
+        with self._lock:
+            self._last_error = f"internal error, live estimate reset to the last batch solve: {err!r}"
+        self._live, self._live_pending = None, []
+        self._dirty = self._batch is not None
 
     def _finish(self) -> None:
         """The last batch solve of everything: the final Estimate equals ``eyesync solve`` of the log."""
@@ -454,6 +494,8 @@ class EyesyncService:
                 "batch_solve_s": _percentiles(np.array(self._batch_s)),
                 "arrival_to_estimate_s": _percentiles(np.array(self._arrival_to_estimate_s)),
                 "last_error": self._last_error,
+                "internal_errors": dict(self._internal_errors),
+                "log_errors": self._log_errors,
                 "not_yet_determined": (latest or {}).get("stats", {}).get("undetermined", {}),
                 "log": str(self.log_path) if self.log_path else None,
                 "batch_solver_pid": self._relin.pid if self._relin else None,

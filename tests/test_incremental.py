@@ -166,3 +166,22 @@ def test_summary_factor_is_the_frames_quadratic():
         d = 1e-4 * rng.normal(size=9)
         assert f.error(values(d)) - e0 == pytest.approx(0.5 * d @ H @ d - g @ d, rel=1e-6, abs=1e-12)
     assert_jacobians_match(f, values(np.zeros(9)))
+
+
+def test_folding_more_frames_than_one_chunk_at_once(two_lap_log):
+    """A new anchor refolds every frame since its snapshot in one call: more images than one evaluation chunk."""
+    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
+    cut = lines[int(len(lines) * 0.75)]
+    anchor_est = _estimator(two_lap_log[:cut])
+    anchor_est.solve()
+    anchor = anchor_est.last_line_anchor
+    full = _estimator(two_lap_log)
+    joints = (full.joints.stamps, full.joints.positions)
+    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
+    whole = IncrementalLine(anchor)
+    whole.fold(dets, joints)
+    chunked = IncrementalLine(dataclasses.replace(anchor, system=dataclasses.replace(anchor.system, chunk_images=7)))
+    fold = chunked.fold(dets, joints)
+    assert fold.used == whole.frames > 7
+    np.testing.assert_allclose(chunked.H, whole.H, rtol=1e-9, atol=1e-9 * np.abs(whole.H).max())
+    np.testing.assert_allclose(chunked.step(), whole.step(), rtol=1e-7, atol=1e-13)

@@ -273,9 +273,51 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
     assert status["frame_update_s"]["n"] >= status["frames"]["folded"]
     assert status["accepted"]["camera/line"] == sum(t == "camera/line" for t, _, _ in messages)
     assert status["rejected"]["total"] == 0 and status["dropped_queue_full"] == 0
+    assert status["frames"]["waiting_for_batch"] == 0  # new line continues the reference: no frame waits
+    assert status["internal_errors"] == {} and status["log_errors"] == 0
     batch = solve_log(service.log_path)
     for name in ("time_offset", "scale_error", "rotation_error"):
         assert final[name]["value"] == pytest.approx(batch[name]["value"], rel=1e-9, abs=1e-12), name
+
+
+def test_worker_survives_an_internal_error_and_a_lost_log_folder(tmp_path, monkeypatch):
+    """A bug in one live update, and the log folder replaced by a file mid-run: reported, nothing stops."""
+    from service.incremental import IncrementalLine
+    from simdata.line import LineScenario, simulate_line
+
+    fold, calls = IncrementalLine.fold, []
+
+    def failing_once(self, dets, joints):
+        calls.append(len(dets))
+        if len(calls) == 20:
+            raise RuntimeError("injected")
+        return fold(self, dets, joints)
+
+    monkeypatch.setattr(IncrementalLine, "fold", failing_once)
+    messages = simulate_line(LineScenario(seed=6, line_length=0.4, laps=1, n_board_views=6)).messages
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohOptions(connect=[endpoint])
+    log_dir = tmp_path / "logs"
+    cfg = ServiceConfig(robot="err", zenoh=ZenohOptions(listen=[endpoint]), log_dir=log_dir, relinearize_period=0.2,
+                        rotate_bytes=200_000)
+    with EyesyncService(cfg) as service:
+        half = len(messages) // 2
+
+        def lose_the_log_folder():
+            for f in log_dir.iterdir():
+                f.unlink()
+            log_dir.rmdir()
+            log_dir.write_text("not a folder")  # the next rotation cannot create its file
+
+        _paced(lambda: zenoh.open(client.config()), "err", messages, speed=3.0, between=lose_the_log_folder)
+        assert wait_for(lambda: service.status()["queue_depth"] == 0)
+        status = service.status()
+        n_folded_at_end = status["frames"]["folded"]
+    assert len(calls) > 20 and status["internal_errors"] == {"RuntimeError": 1}
+    assert status["log_errors"] > 0  # every message after the folder was lost, counted; each still used:
+    assert status["accepted"]["camera/line"] == sum(t == "camera/line" for t, _, _ in messages)
+    assert n_folded_at_end > 20  # the live updates went on after the error
+    assert service.latest["stats"]["line_detections"] == status["accepted"]["camera/line"]  # the final batch has all
 
 
 def test_log_rotation_files_stand_alone_and_replay_whole(tmp_path, board_sim):
