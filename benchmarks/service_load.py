@@ -675,6 +675,10 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "cpu_pct_until_drained": cpu_pct(samples, t0, t_drained),
         "cpu_pct_with_children_publishing": cpu_pct(samples, t0, t_published, col=5),
         "cpu_pct_with_children_until_drained": cpu_pct(samples, t0, t_drained, col=5),
+        # The service's worker thread alone (validation, log, live fold, publish): the rest of the process is
+        # Zenoh's delivery, the callbacks and the sender to the batch child.
+        "cpu_pct_worker_thread_until_drained": (100.0 * status["worker_cpu_s"] / (t_drained - t0)
+                                                if status.get("worker_cpu_s") is not None else None),
         "memory": memory_figures(samples, t0, t_published, t_drained, warmup_sim_s=warmup_sim_s),
         "memory_with_children": memory_figures(samples, t0, t_published, t_drained, col=4, warmup_sim_s=warmup_sim_s),
         # (wall s since the first put, simulated s published, RSS MB, RSS MB with children)
@@ -758,7 +762,7 @@ def report(result: dict) -> str:
         lines.append("")
         lines.append("| speed | publisher lag p99 / max (ms) | update p50 / p99 / max (ms) | n updates | "
                      "latency p50 / p99 / max (ms) | past warm-up: p50 / p99 | never in an estimate | dropped | service CPU %, publishing / "
-                     "until drained (with children) | RSS start / end / max (MB) | with children: start / end / max | "
+                     "until drained (with children); worker thread | RSS start / end / max (MB) | with children: start / end / max | "
                      "RSS slope (MB / sim h), alone / with children | drained | exit |")
         lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
@@ -767,7 +771,8 @@ def report(result: dict) -> str:
         speed = f"{r['speed']:g}x" if isinstance(r["speed"], (int, float)) else "memory run"
         pct = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
         cpu = (f"{pct(r['cpu_pct_publishing'])} / {pct(r['cpu_pct_until_drained'])} "
-               f"({pct(r['cpu_pct_with_children_publishing'])} / {pct(r['cpu_pct_with_children_until_drained'])})")
+               f"({pct(r['cpu_pct_with_children_publishing'])} / {pct(r['cpu_pct_with_children_until_drained'])}); "
+               f"worker thread {pct(r.get('cpu_pct_worker_thread_until_drained'))}")
         mc = r["memory_with_children"]
         slope = " / ".join("-" if x["slope_mb_per_sim_hour"] is None else f"{x['slope_mb_per_sim_hour']:+.0f}"
                            for x in (m, mc))

@@ -90,7 +90,7 @@ def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half
     k = np.searchsorted(stamps, t, side="right") - 1
     if np.any(k < 0) or np.any(t > stamps[-1]):
         raise EyesyncError("an exposure time lies outside the joint states received")
-    first = np.clip(k - half_window + 1, 0, K - n)
+    first = np.minimum(np.maximum(k - half_window + 1, 0), K - n)
     idx = first[:, None] + np.arange(n)[None, :]  # (M, n)
     tau = stamps[idx] - t[:, None]  # (M, n)
     # A typical sample step, only to scale tau (the fit does not depend on it): the mean step of the
@@ -98,7 +98,7 @@ def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half
     used = stamps[idx]
     scale = max(float(np.mean(used[:, -1] - used[:, 0])) / (n - 1), 1e-6) * half_window
     x = tau / scale
-    A = np.stack([x**j for j in range(degree + 1)], axis=2)  # (M, n, d+1)
+    A = x[:, :, None] ** np.arange(degree + 1)  # (M, n, d+1)
     # Rows 0 and 1 of (A^T A)^-1 A^T give the value and the slope at tau = 0.
     P = np.linalg.solve(np.swapaxes(A, 1, 2) @ A, np.swapaxes(A, 1, 2))  # (M, d+1, n)
     w, wd = P[:, 0, :], P[:, 1, :] / scale

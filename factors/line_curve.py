@@ -274,7 +274,18 @@ def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, thre
     image : ndarray, shape (P,)
         Image index of each point, sorted.
     """
-    v = points_uv[:, 1]
+    v, u = points_uv[:, 1], points_uv[:, 0]
+    eye = 1e-9 * np.eye(degree + 1)
+    if n_images == 1:  # one live frame: the same fit on plain 2-D arrays, a fraction of the calls' overhead
+        A = ((v - v.mean()) / 500.0)[:, None] ** np.arange(degree + 1)
+        w = np.ones(len(u))
+        for _ in range(iterations):
+            coef = np.linalg.solve((A * w[:, None]).T @ A + eye, A.T @ (w * u))
+            r = u - A @ coef
+            w_prev, w = w, 1.0 / (1.0 + (r / scale_px) ** 2)
+            if np.max(np.abs(w - w_prev)) < 1e-4:
+                break
+        return (np.abs(r) > threshold_px) & (len(u) >= degree + 3)
     starts = np.searchsorted(image, np.arange(n_images))
     counts = np.diff(np.append(starts, len(image)))
     # Centre and scale v per image for a well-conditioned Vandermonde matrix.
@@ -283,9 +294,7 @@ def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, thre
     A = np.stack([x**k for k in range(degree + 1)], axis=1)  # (P, d+1)
     powers = np.stack([x**k for k in range(2 * degree + 1)], axis=1)  # (P, 2d+1): N_ij = sum w x^(i+j)
     ij = np.add.outer(np.arange(degree + 1), np.arange(degree + 1))
-    u = points_uv[:, 0]
     w = np.ones(len(u))
-    eye = 1e-9 * np.eye(degree + 1)
     for _ in range(iterations):
         sums = np.add.reduceat(w[:, None] * powers, starts, axis=0)  # (M, 2d+1)
         N = sums[:, ij] + eye

@@ -24,6 +24,7 @@ import collections
 import dataclasses
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -46,6 +47,11 @@ log = logging.getLogger(__name__)
 
 # Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
 _JOINTS_AFTER = 6
+# Under load (more than _BACKLOG messages queued) ready line frames are folded together, up to
+# _COALESCE_FRAMES at a time, none held longer than _COALESCE_S after its arrival.
+_BACKLOG = 25
+_COALESCE_FRAMES = 4
+_COALESCE_S = 0.008
 
 
 @dataclass
@@ -109,6 +115,7 @@ class EyesyncService:
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
         self._internal_errors: dict[str, int] = {}
         self._log_errors = 0  # accepted messages that could not be written to the log
+        self._continued_ahead = 0  # times the live reference curve was continued ahead while idle
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
         self._live: IncrementalLine | None = None
@@ -322,6 +329,8 @@ class EyesyncService:
                 if self._dirty and now - last_publish >= self.cfg.min_period:
                     self._publish()
                     last_publish = now
+                if self._live is not None and self._queue.qsize() == 0 and self._live.continue_ahead():
+                    self._continued_ahead += 1  # idle: the reference grows ahead of the line being followed
                 if self._unflushed and self._writer is not None and now - last_flush >= self.cfg.flush_period:
                     # A kill -9 loses at most the accepted messages of the last flush period.
                     self._writer.flush()
@@ -391,6 +400,13 @@ class EyesyncService:
             else:
                 break
         if not ready:
+            return
+        if (self._live is not None and len(ready) < _COALESCE_FRAMES and self._queue.qsize() > _BACKLOG
+                and (now_ns - ready[0].arrival_ns) * 1e-9 < _COALESCE_S):
+            # Behind (messages queued): these wait to be folded with the next ready ones. A fold costs mostly
+            # per call (one frame ~2.5 ms, four ~3.2 ms), so under load batching keeps the worker from
+            # falling further behind; when it keeps up, each frame is folded as soon as it is ready.
+            self._waiting.extendleft(reversed(ready))
             return
         if self._live is None:  # no line solution yet to fold them into: the next batch solve takes them
             self._batch_pending.extend((f.index, f.arrival_ns) for f in ready)
@@ -487,7 +503,8 @@ class EyesyncService:
                 "dropped_queue_full": self._dropped,
                 "queue_depth": self._queue.qsize(),
                 "replayed_from_logs": self._replayed,
-                "frames": dict(self._frames, waiting_for_joints=len(self._waiting)),
+                "frames": dict(self._frames, waiting_for_joints=len(self._waiting),
+                               reference_continued_ahead=self._continued_ahead),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
                 "frame_update_s": _percentiles(np.array(self._frame_update_s)),
                 "publish_s": _percentiles(np.array(self._publish_s)),
@@ -499,6 +516,7 @@ class EyesyncService:
                 "not_yet_determined": (latest or {}).get("stats", {}).get("undetermined", {}),
                 "log": str(self.log_path) if self.log_path else None,
                 "batch_solver_pid": self._relin.pid if self._relin else None,
+                "worker_cpu_s": _thread_cpu_s(self._worker.native_id if self._worker else None),
             }
 
     def _on_estimate_query(self, query) -> None:
@@ -511,6 +529,15 @@ class EyesyncService:
 
     def _on_status_query(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _thread_cpu_s(tid: int | None) -> float | None:
+    """CPU seconds (user + system) of thread ``tid`` of this process (Linux), else None."""
+    try:
+        fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, TypeError):
+        return None
 
 
 def _same_json(payload: bytes, obj: dict) -> bool:
