@@ -55,7 +55,6 @@ _MAX_JOIN = 0.5  # m: line farther ahead than this waits for the batch solve
 _PIECE = 0.05  # m of data one continuation follows at most (a quadratic in the end's frame)
 _PAD = 0.01  # m the continuation reaches past its farthest point
 _BLEND = 0.015  # m over which it turns from the end's tangent onto the points
-_LOOKAHEAD = 0.015  # m: line seen this close to an end continues the reference ahead of the next frames
 _MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then frames wait for one)
 # Frames folded into an anchor without line data (``LineAnchor.from_board``): linearized at dt = dz = da = 0,
 # good for the second or so until the first batch solve with lines; if that does not come, frames wait.
@@ -152,7 +151,6 @@ class IncrementalLine:
         self.frames = 0
         self.added_coefs = 0
         self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
-        self._p2_last: np.ndarray | None = None  # the last frame's points in the plane, for continue_ahead()
 
     @property
     def n_cal(self) -> int:
@@ -171,7 +169,6 @@ class IncrementalLine:
         if self.curve is None and not self._start_reference(p2):
             return FrameFold(0, len(dets))
         self._continue_reference(p2)
-        self._p2_last = p2
         system.curve = self.curve
         images, foot = line_images_from(pts, system.plane, self.curve, theta, a.skew,
                                         refine_intrinsics=st.theta is not None, foot=self._foot)
@@ -238,41 +235,26 @@ class IncrementalLine:
         self._s_last = s
         return changed
 
-    def continue_ahead(self) -> bool:
-        """Continue the reference past an end the last frame's points came within ``_LOOKAHEAD`` of, so that the
-        next frames find it there: the service calls this when idle, keeping the work out of a frame's update.
-        True if it changed."""
-        p2, self._p2_last = self._p2_last, None
-        if p2 is None or self.curve is None:
-            return False
-        changed = False
-        for at_end in (True, False):
-            changed |= self._continue_at(at_end, p2, ahead=_PIECE) is not None
-        return changed
+    def _continue_at(self, at_end: bool, p2: np.ndarray) -> int | None:
+        """Continue the reference past one end towards points (P, 2) beyond it. Returns the coefficient shift
+        (``ReferenceCurve.continued``), or None: they are not its continuation, or too much was added already.
 
-    def _continue_at(self, at_end: bool, p2: np.ndarray, ahead: float | None = None) -> int | None:
-        """Continue the reference past one end towards points (P, 2) beyond it; with ``ahead`` (m), that far
-        past the points near the end. Returns the coefficient shift (``ReferenceCurve.continued``), or None:
-        they are not its continuation, not near it, or too much was added already."""
+        The continuation follows the points (it reaches only ``_PAD`` past them): the offsets' smoothness
+        prior lets them absorb millimetres, not a curvature the reference got wrong (tried: extrapolating
+        5 cm ahead of the followed line biased dz by 5 sigma over a lap).
+        """
         i = -1 if at_end else 0
         T = self.curve.tangent[i] * (1.0 if at_end else -1.0)  # outward
         d = p2 - self.curve.xy[i]
         t, y = d @ T, d @ np.array([-T[1], T[0]])
-        if ahead is not None:
-            # Look-ahead: the last stretch of line seen, extrapolated (a quadratic) past the end.
-            use = t > -_PIECE
-            if t.max() < -_LOOKAHEAD or use.sum() < _MIN_CONTINUE or np.ptp(t[use]) < 0.01:
-                return None
-            gap, length = 0.0, max(float(t.max()), 0.0) + ahead
-        else:
-            near = int(np.argmin(t))
-            gap = max(float(t[near]), 0.0)
-            if gap > _MAX_JOIN or abs(y[near]) > _MAX_GAP + 0.3 * gap:
-                return None  # not ahead of this end
-            use = (t > -_END_MARGIN) & (t < gap + _PIECE)
-            if use.sum() < _MIN_CONTINUE or t[use].max() <= _END_MARGIN:
-                return None
-            length = float(t[use].max()) + _PAD
+        near = int(np.argmin(t))
+        gap = max(float(t[near]), 0.0)
+        if gap > _MAX_JOIN or abs(y[near]) > _MAX_GAP + 0.3 * gap:
+            return None  # not ahead of this end
+        use = (t > -_END_MARGIN) & (t < gap + _PIECE)
+        if use.sum() < _MIN_CONTINUE or t[use].max() <= _END_MARGIN:
+            return None
+        length = float(t[use].max()) + _PAD
         span = np.ptp(t[use])
         if gap <= _MAX_GAP:
             # The line goes on from the end: a quadratic through the points in the end's frame, turned onto

@@ -115,7 +115,6 @@ class EyesyncService:
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
         self._internal_errors: dict[str, int] = {}
         self._log_errors = 0  # accepted messages that could not be written to the log
-        self._continued_ahead = 0  # times the live reference curve was continued ahead while idle
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
         self._live: IncrementalLine | None = None
@@ -329,8 +328,6 @@ class EyesyncService:
                 if self._dirty and now - last_publish >= self.cfg.min_period:
                     self._publish()
                     last_publish = now
-                if self._live is not None and self._queue.qsize() == 0 and self._live.continue_ahead():
-                    self._continued_ahead += 1  # idle: the reference grows ahead of the line being followed
                 if self._unflushed and self._writer is not None and now - last_flush >= self.cfg.flush_period:
                     # A kill -9 loses at most the accepted messages of the last flush period.
                     self._writer.flush()
@@ -503,8 +500,7 @@ class EyesyncService:
                 "dropped_queue_full": self._dropped,
                 "queue_depth": self._queue.qsize(),
                 "replayed_from_logs": self._replayed,
-                "frames": dict(self._frames, waiting_for_joints=len(self._waiting),
-                               reference_continued_ahead=self._continued_ahead),
+                "frames": dict(self._frames, waiting_for_joints=len(self._waiting)),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
                 "frame_update_s": _percentiles(np.array(self._frame_update_s)),
                 "publish_s": _percentiles(np.array(self._publish_s)),

@@ -51,11 +51,9 @@ def test_folded_frames_match_the_batch_solve_within_a_tenth_sigma(two_lap_log):
     assert np.all(np.abs(dX) < 0.1 * np.array(batch["hand_eye_sigma"]["trans"]) + 1e-6)
 
 
-@pytest.mark.parametrize("ahead", [False, True])
-def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once(ahead):
+def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once():
     """First pass along the cable: the anchor's reference covers only the test motion's stretch; the frames
-    beyond (after a gap: the following starts at the far end) are folded in without waiting for a batch solve.
-    With ``ahead`` the service's idle step continues the reference before the next frame needs it."""
+    beyond (after a gap: the following starts at the far end) are folded in without waiting for a batch solve."""
     log = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
     lines = [i for i, (t, _, _) in enumerate(log) if t == "camera/line"]
     cut = lines[len(lines) // 2]
@@ -65,16 +63,8 @@ def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once(ahead)
     assert live.curve.length < 0.2  # the anchor saw a short stretch of the line only
     full = _estimator(log)
     joints = (full.joints.stamps, full.joints.positions)
-    used, grown_in_fold = [], 0
-    for t, _, p in log[cut:]:
-        if t == "camera/line":
-            n = live.curve.n_coefficients
-            used.append(live.fold([parse(t, json.dumps(p).encode())], joints).used)
-            grown_in_fold += live.curve.n_coefficients != n
-            if ahead:
-                live.continue_ahead()
+    used = [live.fold([parse(t, json.dumps(p).encode())], joints).used for t, _, p in log[cut:] if t == "camera/line"]
     assert sum(used) == len(used)  # every frame, none waits for a batch solve
-    assert grown_in_fold <= (3 if ahead else 20) and (ahead or grown_in_fold >= 4)
     assert live.curve.length > 0.55 and live.added_coefs > 10
     got, batch = live.estimate(first), full.solve()
     for name in ("time_offset", "scale_error", "rotation_error"):
