@@ -51,6 +51,12 @@ class PlaneFrame:
         return (p - self.normal * self.offset) @ self.E
 
 
+# Uniform cubic B-spline weights of the 4 coefficients over a knot span, as polynomials in x (rows: powers 0..3):
+# B0 = (1 - x)^3 / 6, B1 = (3x^3 - 6x^2 + 4) / 6, B2 = (-3x^3 + 3x^2 + 3x + 1) / 6, B3 = x^3 / 6; and d/dx.
+_BSPLINE = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
+_BSPLINE_D = np.array([[-3.0, 0.0, 3.0, 0.0], [6.0, -12.0, 6.0, 0.0], [-3.0, 9.0, -9.0, 3.0]]) / 6.0
+
+
 @dataclass(frozen=True)
 class ReferenceCurve:
     """A dense reference polyline in the plane: vertices ``xy`` (M, 2) at arc lengths ``s`` (M,)."""
@@ -180,11 +186,8 @@ class ReferenceCurve:
         """Uniform cubic B-spline: coefficient indices (N, 4), weights (N, 4), d weights / ds (N, 4)."""
         u = s / self.knot_spacing
         k = np.minimum(np.maximum(np.floor(u).astype(int), 0), self.n_coefficients - 4)
-        x = u - k
-        x2, x3 = x * x, x * x * x
-        B = np.column_stack([(1 - x) ** 3, 3 * x3 - 6 * x2 + 4, -3 * x3 + 3 * x2 + 3 * x + 1, x3]) / 6.0
-        dB = np.column_stack([-3 * (1 - x) ** 2, 9 * x2 - 12 * x, -9 * x2 + 6 * x + 3, 3 * x2]) / 6.0
-        return k[:, None] + np.arange(4), B, dB / self.knot_spacing
+        X = (u - k)[:, None] ** np.arange(4)  # [1, x, x^2, x^3], x in [0, 1) within the knot span
+        return k[:, None] + np.arange(4), X @ _BSPLINE, X[:, :3] @ (_BSPLINE_D / self.knot_spacing)
 
 
 def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int = 1,

@@ -95,6 +95,14 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
+def _se3_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (4, 4): ``[R^T, -R^T t]`` (np.linalg.inv costs ~20 us per live frame)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
 def rot_z(a: float) -> np.ndarray:
     T = np.eye(4)
     T[0, 0], T[0, 1], T[1, 0], T[1, 1] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
@@ -192,7 +200,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     de_cam[:, 3:] = g_cam + scale * g_d[:, None] * dlam_dv
     de_cam *= k[:, None]
     # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
-    de_bf = de_cam @ adjoint(np.linalg.inv(XR))
+    de_bf = de_cam @ adjoint(_se3_inverse(XR))
     m = J_c.shape[2]
     n_th = images.drays_dtheta.shape[2] if with_theta else 0
     J_cal = np.empty((len(e), 9 + m + n_th))
