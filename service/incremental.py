@@ -35,11 +35,11 @@ import gtsam
 import numpy as np
 import scipy.linalg
 
+from factors.errors import EyesyncError
+from factors.line_curve import ReferenceCurve
 from service.dense_solver import covariance
 from service.estimate import hand_eye_covariance_flange
 from service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY
-from factors.errors import EyesyncError
-from factors.line_curve import ReferenceCurve
 from service.line_problem import line_images_from, line_points_at
 from service.line_system import LineState, LineSystem
 from service.messages import LineDetection
@@ -151,6 +151,7 @@ class IncrementalLine:
         self.frames = 0
         self.added_coefs = 0
         self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
+        self._foot: tuple | None = None  # ``ReferenceCurve.foot`` of the frame being folded, on ``self.curve``
 
     @property
     def n_cal(self) -> int:
@@ -160,12 +161,12 @@ class IncrementalLine:
         """Linearize ``dets`` at the anchor and add them. ``joints`` must cover each ``stamp + dt``."""
         a = self.anchor
         st = a.state
+        if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
+            return FrameFold(0, len(dets))
         system = dataclasses.replace(a.system, images=None, joints=joints)
         theta = st.theta if st.theta is not None else a.theta
         pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
         p2 = system.plane.to_2d(pts.p)
-        if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
-            return FrameFold(0, len(dets))
         if self.curve is None and not self._start_reference(p2):
             return FrameFold(0, len(dets))
         self._continue_reference(p2)

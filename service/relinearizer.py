@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import os
+import pickle
 import queue
 import socket
 import subprocess
@@ -113,13 +114,18 @@ class Relinearizer:
             if item is None:
                 return
             try:
-                self._conn.send(item)
+                if isinstance(item, bytes):
+                    self._conn.send_bytes(item)
+                else:
+                    self._conn.send(item)
             except OSError:
                 return  # the child is gone; poll() reports nothing more
 
     def feed(self, messages: list[tuple[str, bytes]]) -> None:
         if messages:
-            self._outbox.put(("data", messages))
+            # Pickled now: while the child solves (seconds), what waits here is one compact bytes object per
+            # batch, not a tuple and a bytes object per message (half the memory of a backlog).
+            self._outbox.put(pickle.dumps(("data", messages), protocol=pickle.HIGHEST_PROTOCOL))
             self.forwarded += len(messages)
 
     def request(self) -> None:

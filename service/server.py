@@ -69,7 +69,9 @@ class ServiceConfig:
     joint_window: int = 120_000  # joint states kept for placing frames (2 min at 1 kHz)
     max_frame_wait: float = 1.0  # s a line frame waits for the joint states after its exposure
     rotate_bytes: int = 256 * 2**20  # a new log file after this many payload bytes
-    rotate_seconds: float = 3600.0  # or after this long
+    # or after this long: the MCAP writer keeps one chunk index per flush (10 a second) until the file
+    # closes, ~0.7 kB each, so an hour-long file held ~25 MB of them
+    rotate_seconds: float = 600.0
     final_solve_timeout: float = 600.0  # s that stop() waits for the last batch solve
     # Line frames the batch solver keeps (5 min at 50 Hz); older ones are summarized into one factor on the
     # calibration (service/line_summary.py), so its memory and solve time stay bounded. Runs with fewer
