@@ -249,9 +249,14 @@ def publisher_main(args) -> int:
                 t_pause = time.time()
                 while not stop.is_set():
                     status = _query_json(session, status_key, 10.0)
-                    if status is not None and sum(status["received"].values()) != last_received:
-                        last_received, last_change = sum(status["received"].values()), time.time()
-                    if status is not None and status.get("queue_depth", 0) <= args.max_queue:
+                    progress = None if status is None else (sum(status["received"].values()),
+                                                            status.get("batch_backlog", 0))
+                    if progress is not None and progress != last_received:
+                        last_received, last_change = progress, time.time()
+                    # The whole service keeps up: its queue, and what waits for the batch solver (which may be
+                    # minutes behind when pushed faster than real time; its backlog is memory of the service).
+                    if (status is not None and status.get("queue_depth", 0) <= args.max_queue
+                            and status.get("batch_backlog", 0) <= args.max_batch_backlog):
                         break
                     if time.time() - last_change > args.stall_timeout:
                         stalled = True  # the service took nothing from its queue for that long: give up
@@ -410,6 +415,7 @@ class Publisher:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--publisher", "--log", str(log_path),
                "--connect", endpoint, "--robot", args.robot, "--prefix", args.prefix, "--speed", f"{speed:g}",
                "--out", str(out), "--congestion", args.congestion, "--max-queue", str(max_queue),
+               "--max-batch-backlog", str(args.max_batch_backlog),
                "--stall-timeout", f"{args.stall_timeout:g}"]
         if sim_seconds is not None:
             cmd += ["--sim-seconds", f"{sim_seconds:g}"]
@@ -842,6 +848,8 @@ def parse_args(argv):
     p.add_argument("--memory-speed", type=float, default=0.0,
                    help="memory run's replay speed cap (x real time; 0: as fast as the service keeps up)")
     p.add_argument("--max-queue", type=int, default=5_000, help="memory run: pause while the queue holds more")
+    p.add_argument("--max-batch-backlog", type=int, default=100_000,
+                   help="memory run: pause while more messages than this wait for the batch solver")
     p.add_argument("--json", type=Path, help=f"output (default {DEFAULT_JSON}, {DEFAULT_MEMORY_JSON} for the memory run)")
     p.add_argument("--workdir", type=Path, help="keep the generated log and service logs here (default: a temp dir)")
     # The publisher process (started by this script).

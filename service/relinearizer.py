@@ -52,11 +52,6 @@ def _trim_heap() -> None:
 
 def _child(conn: Connection) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    # Background work: on a small machine the live fold (the parent's worker) must win the CPU when both run.
-    try:
-        os.nice(10)
-    except OSError:
-        pass
     kind, config = conn.recv()
     estimator = Estimator(config)
     received = 0

@@ -501,6 +501,9 @@ class EyesyncService:
                 "rejected": self.rejections.as_dict(),
                 "dropped_queue_full": self._dropped,
                 "queue_depth": self._queue.qsize(),
+                # Accepted messages the batch solver has not solved with yet (it lags by a solve or more).
+                "batch_backlog": (self._relin.forwarded - (self._batch.n_messages if self._batch else 0)
+                                  if self._relin else 0),
                 "replayed_from_logs": self._replayed,
                 "frames": dict(self._frames, waiting_for_joints=len(self._waiting)),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
