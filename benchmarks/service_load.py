@@ -613,7 +613,8 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
 
     publisher = sampler = None
     drained = "not reached"
-    out: dict = {"speed": speed if speed > 0 else "as fast as the service keeps up", "service_cmd": service.cmd}
+    out: dict = {"speed": speed if speed > 0 else "as fast as the service keeps up",
+                 "service_cmd": ["python"] + service.cmd[1:]}  # not this machine's interpreter path
     try:
         with zenoh.open(ZenohOptions(connect=[service.endpoint]).config()) as session:
             sub = session.declare_subscriber(key(args.prefix, args.robot, "estimate"), on_estimate)
