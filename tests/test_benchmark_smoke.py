@@ -104,3 +104,16 @@ def test_service_load_end_to_end(tmp_path):
     assert run["update_source"] == "none reported" or run["update_s"]["n"] >= 1
     assert run["memory"]["start_mb"] > 0 and run["cpu_pct_until_drained"] is not None
     assert {c["check"].split(":")[0] for c in result["checks"]} == {"4x"}
+
+
+def test_live_fold_benchmark_folds_every_frame(tmp_path):
+    """benchmarks/live_fold.py, one pass: every frame folded in both cases, the reference continued on new line."""
+    spec = importlib.util.spec_from_file_location("live_fold", BENCHMARK.parent / "live_fold.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = bench.main(["--repeats", "1", "--json", str(tmp_path / "fold.json")])
+    assert json.loads((tmp_path / "fold.json").read_text())["results"] == out["results"]
+    for name, r in out["results"].items():
+        assert r["folded"] == r["frames"] > 50, name
+        assert 0 < r["fold_ms"]["p50"] <= r["fold_ms"]["p99"] <= r["fold_ms"]["max"], name
+    assert out["results"]["new line (from the board solution)"]["frames_that_continued_the_reference"] > 3

@@ -327,17 +327,20 @@ def test_log_rotation_files_stand_alone_and_replay_whole(tmp_path, board_sim):
     client = ZenohOptions(connect=[endpoint])
     cfg = ServiceConfig(robot="rot", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, rotate_bytes=40_000)
     n_cam = sum(1 for t, _, _ in board_sim.messages if t == "camera/target")
+    setup = [m for m in board_sim.messages if m[0] == "setup"]
     with EyesyncService(cfg) as first, zenoh.open(client.config()) as s:
         time.sleep(0.3)
-        publish(s, "rot", board_sim.messages)
+        # The Setup first, and accepted before the rest: Zenoh does not order messages across keys (each
+        # may arrive on another of its threads), and a file opened before any Setup cannot start with one.
+        publish(s, "rot", setup)
+        assert wait_for(lambda: first._accepted["setup"] == 1)
+        publish(s, "rot", [m for m in board_sim.messages if m[0] != "setup"])
         assert wait_for(lambda: sum(first._accepted.values()) == len(board_sim.messages) and first._queue.empty())
     live = first.latest
     files = sorted(tmp_path.glob("rot-*.mcap"))
     assert len(files) >= 3
     records = [list(read_log(f)) for f in files]
-    # Each file after a rotation starts with the Setup in force (the first one with whatever came first:
-    # Zenoh does not order messages across keys).
-    assert all(r[0].topic == "setup" for r in records[1:])
+    assert all(r[0].topic == "setup" for r in records)  # each file starts with the Setup in force
     logged = sum(len(r) for r in records) - (len(files) - 1)  # the Setup is repeated once per extra file
     assert logged == len(board_sim.messages)
     with EyesyncService(ServiceConfig(robot="rot", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path)) as second:

@@ -1,0 +1,128 @@
+"""Time of the live service's per-frame update alone: one line frame folded into the last batch solution.
+
+Two cases on a simulated one-lap log (``simdata.line``, seed 4, 0.6 m of cable):
+
+- **known line**: the anchor is a batch solve of 75 % of a two-lap log; the remaining frames revisit
+  the line its reference covers;
+- **new line**: the anchor is the board solution alone (``LineAnchor.from_board``); every line frame
+  of the lap is folded in order, so the first starts the reference curve and the others continue it
+  (``IncrementalLine._continue_reference``) as the robot moves onto new line.
+
+Each frame is folded on its own (``IncrementalLine.fold``) with the joint states around it, as the
+service does at real time; the figures are wall-clock per frame, in one process with nothing else
+running (the service adds the GIL it shares with Zenoh's callbacks, and the batch child on the
+other core: ``benchmarks/service_load.py``).
+
+    python benchmarks/live_fold.py [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads make them slower
+
+import argparse
+import datetime as dt_module
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+for _p in (str(REPO), str(REPO / "benchmarks")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+from provenance import git_describe, machine  # noqa: E402
+from service.estimator import Estimator  # noqa: E402
+from service.incremental import IncrementalLine  # noqa: E402
+from service.messages import parse  # noqa: E402
+from simdata.line import LineScenario, simulate_line  # noqa: E402
+
+DEFAULT_JSON = Path("benchmarks/results/live_fold.json")
+
+
+def _estimator(messages) -> Estimator:
+    est = Estimator()
+    for topic, _, payload in messages:
+        est.add(topic, json.dumps(payload).encode())
+    return est
+
+
+def _case(messages, cut_frame: int, repeats: int) -> dict:
+    """Fold every line frame from line frame ``cut_frame`` on into a batch solve of what came before."""
+    lines = [i for i, (t, _, _) in enumerate(messages) if t == "camera/line"]
+    cut = lines[cut_frame]
+    anchor = _estimator(messages[:cut])
+    anchor.solve()
+    full = _estimator(messages)
+    stamps, positions = full.joints.stamps, full.joints.positions
+    dets = [parse(t, json.dumps(p).encode()) for t, _, p in messages[cut:] if t == "camera/line"]
+    windows = []
+    for d in dets:  # the joint states the service would hand over: a margin of samples around the exposure
+        i = int(np.searchsorted(stamps, d.stamp + anchor.last_line_anchor.state.dt))
+        windows.append((stamps[max(i - 12, 0):i + 12].copy(), positions[max(i - 12, 0):i + 12].copy()))
+    times, grew = [], []
+    for _ in range(repeats):
+        live = IncrementalLine(anchor.last_line_anchor)
+        for d, w in zip(dets, windows):
+            n = live.curve.n_coefficients if live.curve is not None else 0
+            t0 = time.perf_counter()
+            live.fold([d], w)
+            times.append(time.perf_counter() - t0)
+            grew.append(live.curve is not None and live.curve.n_coefficients != n)
+    t, g = np.array(times) * 1e3, np.array(grew)
+    out = {"frames": len(dets), "folded": live.frames, "repeats": repeats,  # folded: in one pass
+           "fold_ms": {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99)), "max": float(t.max())},
+           "frames_that_continued_the_reference": int(g.sum() // repeats)}
+    if g.any():
+        out["fold_ms_when_continuing"] = {"p50": float(np.percentile(t[g], 50)), "max": float(t[g].max())}
+        out["fold_ms_otherwise"] = {"p50": float(np.percentile(t[~g], 50)), "p99": float(np.percentile(t[~g], 99))}
+    return out
+
+
+def report(results: dict) -> str:
+    lines = ["| case | frames (folded) | fold p50 / p99 / max (ms) | frames continuing the reference (p50 ms) |",
+             "|---|---|---|---|"]
+    for name, r in results.items():
+        f = r["fold_ms"]
+        cont = r["frames_that_continued_the_reference"]
+        extra = f" ({r['fold_ms_when_continuing']['p50']:.2f})" if cont else ""
+        lines.append(f"| {name} | {r['frames']} ({r['folded']}) | {f['p50']:.2f} / {f['p99']:.2f} / "
+                     f"{f['max']:.2f} | {cont}{extra} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the benchmark, write the JSON, print a table; returns the JSON dict."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", type=Path, default=REPO / DEFAULT_JSON)
+    args = p.parse_args(argv)
+    git, t0 = git_describe(), time.perf_counter()
+    two_laps = simulate_line(LineScenario(seed=4, line_length=0.6, laps=2, n_board_views=8)).messages
+    one_lap = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
+    n_lines = sum(t == "camera/line" for t, _, _ in two_laps)
+    results = {"known line": _case(two_laps, int(0.75 * n_lines), args.repeats),
+               "new line (from the board solution)": _case(one_lap, 0, args.repeats)}
+    meta = {"command": ("python benchmarks/live_fold.py " + shlex.join(argv)).strip(),
+            "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
+            "machine": machine(),
+            "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+            "git": git, "runtime_s": time.perf_counter() - t0,
+            "notes": "wall clock per frame, one frame per fold, one process; 30-point frames"}
+    out = {"meta": meta, "results": results}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    print(report(results))
+    return out
+
+
+if __name__ == "__main__":
+    main()
