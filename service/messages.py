@@ -247,7 +247,7 @@ def _load(payload: bytes | str | dict) -> dict:
     except UnicodeDecodeError as e:
         raise MessageError("bad_json", f"payload is not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = _DECODER.decode(text)
     except MessageError:
         raise
     except RecursionError:
@@ -263,6 +263,10 @@ def _load(payload: bytes | str | dict) -> dict:
 def _reject_constant(name: str):
     # Python's json accepts NaN/Infinity literals, which are not JSON.
     raise MessageError("non_finite", f"payload holds {name}, which is not a finite number")
+
+
+# One decoder for every message: json.loads with any option builds a new JSONDecoder per call (~5 us, at 1 kHz).
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
 
 
 # ----------------------------------------------------------------------------

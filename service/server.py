@@ -319,7 +319,9 @@ class EyesyncService:
                 self._forward()
                 self._fold_ready_frames()
                 now = time.monotonic()
-                if now - last_poll >= 0.01:  # each poll is a syscall that gives up the GIL: not on every pass
+                # Each poll is a syscall that gives up the GIL (measured: ~1 ms to get it back at 5 kHz of
+                # callbacks); a batch answer comes every second or so, so 20 times a second is enough.
+                if now - last_poll >= 0.05:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
                         self._take_batch(got)
