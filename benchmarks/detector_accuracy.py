@@ -25,9 +25,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads make them slower
 
 import argparse
-import datetime as dt_module
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -40,7 +38,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
         sys.path.insert(0, _p)
 
 # Imported after the path set-up just above (benchmarks/ and the repository root).
-from provenance import git_describe, machine
+from provenance import git_describe, run_meta
 
 from clients.sim_cell.detectors import detect_board, detect_line
 from clients.sim_cell.scene import CellConfig, SimCell
@@ -139,14 +137,9 @@ def main(argv: list[str] | None = None) -> dict:
     git = git_describe()
     t0 = time.perf_counter()
     results = [run_one(k, args.board_views, args.line_views, args.seed) for k in args.supersample]
-    meta = {"command": ("python benchmarks/detector_accuracy.py " + shlex.join(argv)).strip(),
-            "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
-            "machine": machine(),
-            "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-            "git": git, "runtime_s": time.perf_counter() - t0,
-            "notes": "line errors along u on every 4th row; board errors are 2-D norms; times are wall clock, "
-                     "one process, on a machine shared with others (about 20 % run to run)"}
+    meta = run_meta("detector_accuracy.py", argv, git, time.perf_counter() - t0,
+                    notes="line errors along u on every 4th row; board errors are 2-D norms; times are wall clock, "
+                          "one process, on a machine shared with others (about 20 % run to run)")
     out = {"meta": meta, "results": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1) + "\n")

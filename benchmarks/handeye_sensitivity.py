@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
-from provenance import git_describe, machine, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine, nproc, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
 
 OPENCV_METHODS = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 METHODS = OPENCV_METHODS + ("eyesync",)
@@ -428,11 +428,10 @@ def run_all(configs: list[dict], trials: int, jobs: int) -> list[list[dict]]:
 def metadata(argv: list[str], args: argparse.Namespace, configs: list[dict], runtime_s: float, git: str) -> dict:
     from service.estimator import EstimatorConfig
 
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {"command": "python benchmarks/handeye_sensitivity.py " + shlex.join(argv),
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": machine(),
-            "nproc": nproc, "jobs": args.jobs, "git": git, "trials": args.trials,
+            "nproc": nproc(), "jobs": args.jobs, "git": git, "trials": args.trials,
             "grid": {"robots": args.robots, "mu_A_deg": args.mu_a, "delta_B_px": args.delta_b, "eta": args.eta},
             "seed_rule": "1000 * config_index + trial", "estimator_config": dataclasses.asdict(EstimatorConfig()),
             "runtime_s": runtime_s, "failures": sum(c["failures"] for c in configs),

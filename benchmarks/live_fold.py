@@ -23,9 +23,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads make them slower
 
 import argparse
-import datetime as dt_module
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -37,7 +35,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from provenance import git_describe, machine  # noqa: E402
+from provenance import git_describe, run_meta  # noqa: E402
 from service.estimator import Estimator  # noqa: E402
 from service.incremental import IncrementalLine  # noqa: E402
 from service.messages import parse  # noqa: E402
@@ -110,13 +108,8 @@ def main(argv: list[str] | None = None) -> dict:
     n_lines = sum(t == "camera/line" for t, _, _ in two_laps)
     results = {"known line": _case(two_laps, int(0.75 * n_lines), args.repeats),
                "new line (from the board solution)": _case(one_lap, 0, args.repeats)}
-    meta = {"command": ("python benchmarks/live_fold.py " + shlex.join(argv)).strip(),
-            "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
-            "machine": machine(),
-            "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-            "git": git, "runtime_s": time.perf_counter() - t0,
-            "notes": "wall clock per frame, one frame per fold, one process; 30-point frames"}
+    meta = run_meta("live_fold.py", argv, git, time.perf_counter() - t0,
+                    notes="wall clock per frame, one frame per fold, one process; 30-point frames")
     out = {"meta": meta, "results": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1) + "\n")

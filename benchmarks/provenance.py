@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
+import os
 import platform
+import shlex
 import subprocess
 from pathlib import Path
 
@@ -33,6 +36,20 @@ def machine() -> str:
     """Host, architecture, OS release and Python version, one line."""
     return (f"{platform.node()} {platform.machine()} {platform.system()} {platform.release()}, "
             f"Python {platform.python_version()}")
+
+
+def nproc() -> int:
+    """CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def run_meta(script: str, argv: list[str], git: str, runtime_s: float, **extra) -> dict:
+    """The ``meta`` of a benchmark's JSON: its command line, date, machine, CPUs, load, commit, run time."""
+    return {"command": (f"python benchmarks/{script} " + shlex.join(argv)).strip(),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "machine": machine(), "nproc": nproc(),
+            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+            "git": git, "runtime_s": runtime_s, **extra}
 
 
 def write_results(result: dict, report: str, json_path: Path, markdown_path: Path) -> None:

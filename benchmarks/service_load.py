@@ -90,7 +90,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
 
 import zenoh  # noqa: E402
 
-from provenance import git_describe, machine  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine, nproc  # noqa: E402 (benchmarks/ is put on the path just above)
 from service.log import read_log  # noqa: E402
 from service.zenoh_io import INPUT_TOPICS, ZenohOptions, key  # noqa: E402
 
@@ -897,11 +897,10 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"memory run: {memory_s:.0f} simulated s ...", flush=True)
             memory_run = run_once(args, log_path, args.memory_speed, workdir / "memory", sim_seconds=memory_s,
                                   loop_start=loop_start, max_queue=args.max_queue)
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     meta = {"command": "python benchmarks/service_load.py " + shlex.join(argv),
             "date": dt_module.datetime.now(dt_module.timezone.utc).isoformat(timespec="seconds"),
             "machine": machine(),
-            "nproc": nproc, "git": git, "runtime_s": time.perf_counter() - t_run,
+            "nproc": nproc(), "git": git, "runtime_s": time.perf_counter() - t_run,
             "load_average_start": load_start, "load_average_end": os.getloadavg(),
             "log": {**log_info, "generated": args.log is None, "seed": args.seed if args.log is None else None,
                     "path": str(args.log) if args.log else None},

@@ -45,7 +45,7 @@ for _p in (str(REPO), str(REPO / "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from provenance import git_describe, machine, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import git_describe, machine, nproc, write_results  # noqa: E402 (benchmarks/ is put on the path just above)
 
 DEFAULT_JSON = "benchmarks/results/sync_accuracy.json"
 DEFAULT_MARKDOWN = "docs/sync_accuracy.md"
@@ -453,11 +453,10 @@ def main(argv: list[str] | None = None) -> dict:
     runtime = time.perf_counter() - t0
     cases.sort(key=lambda c: ([k for k, _, _ in SCENARIOS].index(c["scenario"]), c["seed"]))
     scenarios = [aggregate(key, [c for c in cases if c["scenario"] == key]) for key in args.scenarios]
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     meta = {"command": "python benchmarks/sync_accuracy.py " + shlex.join(argv),
             "date": dt_module.datetime.now(dt_module.timezone.utc).isoformat(timespec="seconds"),
             "machine": machine(),
-            "nproc": nproc, "jobs": args.jobs, "git": git, "seeds": args.seeds, "runtime_s": runtime,
+            "nproc": nproc(), "jobs": args.jobs, "git": git, "seeds": args.seeds, "runtime_s": runtime,
             "load_average_start": load_start, "load_average_end": os.getloadavg() if hasattr(os, "getloadavg") else None,
             "mean_solve_s": {name: _mean([c[name]["solve_s"] for c in cases
                                           if name in c and "error" not in c[name]]) for name, _ in METHODS}}
