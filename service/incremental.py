@@ -151,7 +151,6 @@ class IncrementalLine:
         self.frames = 0
         self.added_coefs = 0
         self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
-        self._foot: tuple | None = None  # ``ReferenceCurve.foot`` of the frame being folded, on ``self.curve``
 
     @property
     def n_cal(self) -> int:
@@ -169,10 +168,10 @@ class IncrementalLine:
         p2 = system.plane.to_2d(pts.p)
         if self.curve is None and not self._start_reference(p2):
             return FrameFold(0, len(dets))
-        self._continue_reference(p2)
+        foot = self._continue_reference(p2)
         system.curve = self.curve
         images, foot = line_images_from(pts, system.plane, self.curve, theta, a.skew,
-                                        refine_intrinsics=st.theta is not None, foot=self._foot)
+                                        refine_intrinsics=st.theta is not None, foot=foot)
         s = foot[0]
         # Points whose foot falls at an end of the reference are dropped (their residual would be
         # measured to the clipped end point); a frame left with too few points waits for a batch solve.
@@ -212,12 +211,11 @@ class IncrementalLine:
         self._grow(ReferenceCurve.from_polyline(poly, self.anchor.knot_spacing), 0)
         return True
 
-    def _continue_reference(self, p2: np.ndarray) -> bool:
-        """Continue the reference past its ends where points (P, 2) lie beyond them. True if it changed.
+    def _continue_reference(self, p2: np.ndarray) -> tuple:
+        """Continue the reference past its ends where points (P, 2) lie beyond them.
 
-        Leaves ``self._foot``: the points' foot on the final curve (``ReferenceCurve.foot``).
+        Returns the points' foot on the final curve (``ReferenceCurve.foot``).
         """
-        changed = False
         s_guess = self._s_last if len(self._s_last) == len(p2) else None
         for _ in range(20):
             foot = self.curve.foot(p2, s_guess)
@@ -230,11 +228,9 @@ class IncrementalLine:
                         break
             if shift is None:
                 break
-            changed = True
             s_guess = s + shift * self.curve.knot_spacing  # the old foot points, on the new curve's arc length
-        self._foot = foot
         self._s_last = s
-        return changed
+        return foot
 
     def _continue_at(self, at_end: bool, p2: np.ndarray) -> int | None:
         """Continue the reference past one end towards points (P, 2) beyond it. Returns the coefficient shift
