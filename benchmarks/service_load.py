@@ -669,7 +669,11 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "update_source": update_source, "update_s": status.get(update_source),
         "service_updates": status.get("updates"),
         "service_publish_s": status.get("publish_s"), "service_batch_solve_s": status.get("batch_solve_s"),
+        "service_batch_adopt_s": status.get("batch_adopt_s"),
         "latency_s": percentiles(lat), "lines_never_in_an_estimate": never,
+        # Each detection: [put - publisher start, latency] in s (NaN: never in an estimate), to see when it was slow.
+        "latency_by_put": [[round(float(t - pub["t_start"]), 4), round(float(x), 5)]
+                           for t, x in zip(put, detection_latencies(put, estimates))],
         "latency_after_first_line_estimate_s": percentiles(steady),
         "first_line_estimate_after_s": float(first_line_estimate - pub["t_start"])
         if np.isfinite(first_line_estimate) else None,

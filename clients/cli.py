@@ -144,7 +144,9 @@ def _cmd_serve(args) -> int:
         setup = setup.get("setup", setup)
     cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
                         log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup,
-                        relinearize_period=args.relinearize_period, rotate_bytes=int(args.rotate_mb * 2**20),
+                        relinearize_period=args.relinearize_period, relinearize_duty=args.relinearize_duty,
+                        batch_nice=args.batch_nice,
+                        rotate_bytes=int(args.rotate_mb * 2**20),
                         batch_line_frames=args.batch_line_frames,
                         profile=Path(args.profile) if args.profile else None)
     stop = threading.Event()
@@ -241,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds between published estimates (default 0: after every update)")
     sv.add_argument("--relinearize-period", type=float, default=1.0,
                     help="seconds between the starts of two background batch solves")
+    sv.add_argument("--relinearize-duty", type=float, default=0.5,
+                    help="at most this fraction of the time in background batch solves (0-1]")
+    sv.add_argument("--batch-nice", type=int, default=5,
+                    help="niceness of the background batch solver process (live updates first)")
     sv.add_argument("--rotate-mb", type=float, default=256.0, help="start a new log file after this many MB")
     sv.add_argument("--batch-line-frames", type=int, default=15_000,
                     help="line frames the batch solver keeps before summarizing the oldest (bounded memory)")

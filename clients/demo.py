@@ -53,7 +53,7 @@ def run_board_demo(out_dir: str, seed: int = 1, views: int = 12) -> dict:
     if estimate["T_flange_camera"] is not None:
         sig = np.linalg.norm(estimate["hand_eye_sigma"]["trans"]) * 1e3
         rows.append(("eyesync", *hand_eye_errors(np.asarray(estimate["T_flange_camera"]), X_true), sig))
-    print(f"\n| method | U_R (Frobenius) | U_T (mm) | reported 1-sigma (mm) |\n|---|---|---|---|")
+    print("\n| method | U_R (Frobenius) | U_T (mm) | reported 1-sigma (mm) |\n|---|---|---|---|")
     for name, ur, ut, s in rows:
         print(f"| {name} | {ur:.5f} | {ut:.3f} | {'' if s is None else f'{s:.3f}'} |")
     print(f"\nrms reprojection {estimate['stats']['rms_reprojection_px']:.3f} px; "

@@ -256,7 +256,7 @@ class Estimator:
                                                          spec.camera.skew,
                                                          max(self.config.line.outlier_px, 8 * spec.pixel_sigma),
                                                          self.config.line.offset_prior_sigma,
-                                                         self.config.line.smoothness_sigma)
+                                                         self.config.line.smoothness_sigma, data.stamp_limit)
         ev = data.block.system.evaluate(data.block.state(res.values), jacobians=False)
         n_pts = len(data.block.system.images.rays)
         if self.config.max_line_frames is not None and len(self.lines) > self.config.max_line_frames:

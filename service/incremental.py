@@ -86,11 +86,14 @@ class LineAnchor:
     offset_prior_sigma: float = 0.01  # m: the batch solve's priors on the curve (LineConfig), for added coefficients
     smoothness_sigma: float = 1e-3
     knot_spacing: float = 0.02  # m, for a curve started live (``from_board``: ``system.curve`` is None)
+    # s: the batch skipped the line frames stamped after this (their joint states had not all arrived);
+    # the live updater folds them in like the frames that came after the batch's snapshot
+    stamp_limit: float = np.inf
 
     @classmethod
     def from_solution(cls, block, values: gtsam.Values, marginals, theta: np.ndarray, skew: float,
                       outlier_px: float, offset_prior_sigma: float = 0.01,
-                      smoothness_sigma: float = 1e-3) -> "LineAnchor":
+                      smoothness_sigma: float = 1e-3, stamp_limit: float = np.inf) -> "LineAnchor":
         keys = ([X_KEY, DT_KEY, DZ_KEY, DA_KEY] + ([OFFSETS_KEY] if block.has_c else [])
                 + ([INTRINSICS_KEY] if block.n_theta else []) + [COEF_KEY])
         sl = marginals.layout.slices
@@ -99,7 +102,7 @@ class LineAnchor:
         info = covariance(0.5 * (C + C.T))  # the inverse, by the same scaled Cholesky
         system = dataclasses.replace(block.system, images=None, joints=None, freeze_weights=False)
         return cls(system, block.state(values), 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px,
-                   offset_prior_sigma, smoothness_sigma)
+                   offset_prior_sigma, smoothness_sigma, stamp_limit=stamp_limit)
 
     @classmethod
     def from_board(cls, system: LineSystem, state: LineState, cov: np.ndarray, prior_sigmas: tuple[float, float, float],
@@ -117,7 +120,7 @@ class LineAnchor:
         info[np.ix_(cal, cal)] = covariance(0.5 * (cov + cov.T))
         info[6:9, 6:9] = np.diag(1.0 / np.asarray(prior_sigmas) ** 2)
         return cls(system, state, 0.5 * (info + info.T), np.asarray(theta), skew, outlier_px, offset_prior_sigma,
-                   smoothness_sigma, knot_spacing)
+                   smoothness_sigma, knot_spacing, stamp_limit=-np.inf)  # the board solve had no line frame
 
     @property
     def n_cal(self) -> int:
@@ -325,12 +328,30 @@ class IncrementalLine:
 
     def covariance(self) -> np.ndarray:
         return covariance(self.info + self.H)
+
+    def step_and_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``step()`` and the covariance of the first ``k`` variables, from one Cholesky factorization.
+
+        ``(A^-1)[:k, :k] = Z^T Z`` with ``Z = L^-1 [I_k; 0]`` (``A = L L^T``): k triangular solves
+        instead of the whole inverse (these publish every estimate, up to 250 a second).
+        """
+        if self.frames == 0:
+            return np.zeros(len(self.eta)), self.covariance()[:k, :k]
+        A = self.info + self.H
+        d = np.sqrt(np.diag(A))
+        try:
+            L = scipy.linalg.cholesky(A / np.outer(d, d), lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return self.step(), self.covariance()[:k, :k]
+        dx = scipy.linalg.cho_solve((L, True), self.eta / d, check_finite=False) / d
+        Z = scipy.linalg.solve_triangular(L, np.eye(len(A), k), lower=True, check_finite=False)
+        return dx, (Z.T @ Z) / np.outer(d[:k], d[:k])
     def estimate(self, anchor_estimate: dict) -> dict:
         """``anchor_estimate`` (the batch solve's Estimate) moved by the frames folded in since."""
         est = dict(anchor_estimate)
         if self.frames == 0:
             return est
-        dx, cov = self.step(), self.covariance()
+        dx, cov = self.step_and_covariance(9)
         X = gtsam.Pose3(self.anchor.state.X).retract(dx[:6])
         if est.get("T_flange_camera") is not None:
             C = hand_eye_covariance_flange(X, cov[:6, :6])

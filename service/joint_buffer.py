@@ -112,6 +112,7 @@ class JointWindow:
         self._q = np.empty((capacity, 6))
         self._n = 0
         self._sorted = True
+        self._last = -np.inf  # the largest stamp (a Python float: read after every state at 5 kHz)
         self.dropped_old = 0  # states pushed out of the window
 
     def __len__(self) -> int:
@@ -125,8 +126,10 @@ class JointWindow:
             self._q[:keep] = self._q[self._n - keep:self._n]
             self.dropped_old += self._n - keep
             self._n = keep
-        if self._n and stamp < self._t[self._n - 1]:
+        if stamp < self._last:
             self._sorted = False
+        else:
+            self._last = float(stamp)
         self._t[self._n] = stamp
         self._q[self._n] = position
         self._n += 1
@@ -140,8 +143,7 @@ class JointWindow:
 
     @property
     def last_stamp(self) -> float:
-        self._sort()
-        return float(self._t[self._n - 1]) if self._n else -np.inf
+        return self._last
 
     @property
     def first_stamp(self) -> float:

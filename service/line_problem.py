@@ -94,6 +94,7 @@ class LineData:
     skipped: int
     outliers: int  # points dropped as gross outliers of their image
     lateral_per_image: np.ndarray  # (M,) points seen more than ``LineConfig.lateral_offset`` from the centre column
+    stamp_limit: float = np.inf  # s: detections stamped later were skipped (too near the last joint state)
 
     @property
     def lateral_points(self) -> int:
@@ -160,7 +161,7 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     return LineData(block, priors, initial,
                     {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
                     np.bincount(pts.image, np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset,
-                                minlength=len(dets)).astype(int))
+                                minlength=len(dets)).astype(int), float(stamps_j[-1] - W))
 
 
 @dataclass

@@ -29,6 +29,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
 
 from factors.camera import Camera
 from factors.errors import EyesyncError
@@ -213,6 +214,10 @@ def parse(topic: str, payload: bytes | str | dict):
     MessageError
         With ``reason`` and a message ``"<topic>: <field> ..."``.
     """
+    if topic == "joint_states" and type(payload) is bytes:
+        fast = _joint_state_fast(payload)
+        if fast is not None:
+            return fast
     parser = _PARSERS.get(topic)
     if parser is None:
         raise MessageError("unknown_topic", f"{topic!r}: unknown topic, expected one of {', '.join(TOPICS)}", topic)
@@ -439,6 +444,31 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------
 # Per-topic parsers
 # ----------------------------------------------------------------------------
+
+
+def _joint_state_fast(payload: bytes) -> JointState | None:
+    """A well-formed joint state in ~3 us (the general path: ~20 us; 1-5 kHz of these, parsed in two processes).
+
+    ``None`` for anything not plainly valid, which then takes the general path and its precise error.
+    orjson differs from the standard decoder only where this returns ``None``: it refuses what the
+    contract refuses (NaN, Infinity, 1e999), and turns integers beyond 64 bits into floats, which fail
+    the ``seq`` type check here (a huge stamp or angle is out of range either way).
+    """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        obj = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return None
+    if type(obj) is not dict:
+        return None
+    stamp, seq, q = obj.get("stamp"), obj.get("seq"), obj.get("position")
+    if (type(stamp) is float and abs(stamp) < MAX_ABS_STAMP and type(seq) is int and 0 <= seq < MAX_SEQ
+            and type(q) is list and len(q) == 6 and all(type(v) is float for v in q)):
+        position = np.array(q)
+        position.flags.writeable = False
+        return JointState(stamp, seq, position)
+    return None
 
 
 def _parse_joint_state(obj: dict) -> JointState:

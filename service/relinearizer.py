@@ -5,6 +5,7 @@ batch solve of minutes of data takes seconds; in a process of its own it neither
 shares a core with it. The child keeps an ``Estimator`` fed with every accepted message (the same
 ``Estimator.add`` as the batch command) and, when asked, solves everything it has and sends back the
 Estimate with the line linearization the live updates start from (``service/incremental.py``).
+It runs niced (``nice``): when the machine is busy, the live updates come first.
 
 Protocol over one ``multiprocessing`` pipe: the parent sends ``("data", [(topic, payload), ...])`` and
 ``("solve", None)``; the child answers
@@ -50,8 +51,10 @@ def _trim_heap() -> None:
         pass
 
 
-def _child(conn: Connection) -> None:
+def _child(conn: Connection, nice: int = 0) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if nice:
+        os.nice(nice)
     kind, config = conn.recv()
     estimator = Estimator(config)
     received = 0
@@ -82,12 +85,12 @@ def _child(conn: Connection) -> None:
 class Relinearizer:
     """Handle on the solver process. ``feed`` messages, ``request`` a solve, ``poll`` for its answer."""
 
-    def __init__(self, config: EstimatorConfig):
+    def __init__(self, config: EstimatorConfig, nice: int = 0):
         # A fresh interpreter on ``python -m`` (not multiprocessing's spawn, which imports the parent's
         # __main__ again and so runs any unguarded script twice), talking over a socket pair.
         mine, theirs = socket.socketpair()
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-        self._proc = subprocess.Popen([sys.executable, "-m", "service.relinearizer", str(theirs.fileno())],
+        self._proc = subprocess.Popen([sys.executable, "-m", "service.relinearizer", str(theirs.fileno()), str(int(nice))],
                                       pass_fds=(theirs.fileno(),), env=env)
         theirs.close()
         self._sock = mine
@@ -164,4 +167,4 @@ class Relinearizer:
 
 
 if __name__ == "__main__":
-    _child(Connection(int(sys.argv[1])))
+    _child(Connection(int(sys.argv[1])), int(sys.argv[2]) if len(sys.argv) > 2 else 0)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 import zenoh
 
 from factors.errors import EyesyncError
@@ -47,11 +48,15 @@ log = logging.getLogger(__name__)
 
 # Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
 _JOINTS_AFTER = 6
-# Under load (more than _BACKLOG messages queued) ready line frames are folded together, up to
-# _COALESCE_FRAMES at a time, none held longer than _COALESCE_S after its arrival.
-_BACKLOG = 25
-_COALESCE_FRAMES = 4
-_COALESCE_S = 0.008
+# Under load (the last ingest pass left messages waiting) ready line frames are folded together: held
+# until _COALESCE_FRAMES are ready or the first has been ready for _COALESCE_S.
+_COALESCE_FRAMES = 2
+_COALESCE_S = 0.004
+_MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when catching up
+# A batch answer's refold: _REFOLD_CHUNK frames per fold (16 take ~5 ms, 0.33 ms a frame), for about
+# _ADOPT_BUDGET_S per worker pass.
+_REFOLD_CHUNK = 12
+_ADOPT_BUDGET_S = 0.004
 
 
 @dataclass
@@ -62,6 +67,14 @@ class ServiceConfig:
     log_dir: Path | None = None
     min_period: float = 0.0  # s between published estimates (0: after every update)
     relinearize_period: float = 1.0  # s between the starts of two batch solves (when new data came)
+    # At most this fraction of the time solving: a solve that took S s is followed by the next no sooner
+    # than S / relinearize_duty after its start. The batch child then leaves the service's own process a
+    # core on a 2-core machine (at 5x real time it solved back to back: 0.6 s solves every 0.8 s).
+    relinearize_duty: float = 0.5
+    # The batch child's niceness: on a busy machine its solves (a core for ~0.5 s each) starved the worker
+    # (5x real time: clusters of frames 30-80 ms late). Mild, so that it still keeps up: at +10 it fell
+    # behind in an hour-long run as fast as the service could take it (session 3).
+    batch_nice: int = 5
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
@@ -87,6 +100,22 @@ class _Frame:
     arrival_ns: int
 
 
+@dataclass
+class _Adoption:
+    """A batch answer being taken: the frames placed since its snapshot, still to fold into its anchor."""
+    got: Solved
+    live: IncrementalLine | None
+    redo: collections.deque
+    work_s: float = 0.0  # worker time spent on it so far
+    overlap: int = 0  # frames refolded that its Estimate counts already (the batch skipped them)
+
+
+def _in_batch(f: _Frame, got: Solved) -> bool:
+    """Whether the batch solve ``got`` used line frame ``f`` (it skips those stamped past its joint states)."""
+    limit = got.anchor.stamp_limit if got.anchor is not None else np.inf
+    return f.index < got.n_messages and f.det.stamp <= limit
+
+
 class EyesyncService:
     """One robot's estimator on a Zenoh session. ``start()``, then ``stop()`` (or use ``with``)."""
 
@@ -94,13 +123,20 @@ class EyesyncService:
         check_id("robot id", cfg.robot)
         for part in cfg.prefix.split("/"):
             check_id("key prefix segment", part)
+        if not 0.0 < cfg.relinearize_duty <= 1.0:
+            raise EyesyncError(f"relinearize_duty must be in (0, 1], got {cfg.relinearize_duty!r}")
         self.cfg = cfg
         self.rejections = RejectionCounter()
         self.setup: Setup | None = None
         self._seqs = {t: SeqWindow() for t in INPUT_TOPICS if t != "setup"}
         self._joints = JointWindow(cfg.joint_window)
+        # (window size when measured, s): the joint sampling step; 1 ms, a conservative guess, until measured
+        self._joint_step = (0, 1e-3)
         # SimpleQueue (C): queue.Queue's locks and conditions cost ~10 us a message at 5 kHz. Bounded by hand.
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # Setup and camera messages
+        self._joint_samples = None  # the joint states' zenoh.Handler (FifoChannel), set by start()
+        self._behind = False  # the last ingest pass ran out of time with messages waiting
+        self._more_waiting = False  # it left messages waiting (out of time, or to fold a frame first)
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards _latest* and the counters read by the status queryable
         self._latest: dict | None = None
@@ -114,14 +150,18 @@ class EyesyncService:
         self._publish_s: collections.deque = collections.deque(maxlen=20_000)
         self._arrival_to_estimate_s: collections.deque = collections.deque(maxlen=20_000)
         self._batch_s: collections.deque = collections.deque(maxlen=1000)
+        self._adopt_s: collections.deque = collections.deque(maxlen=1000)  # taking a batch answer (refold)
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
         self._internal_errors: dict[str, int] = {}
         self._log_errors = 0  # accepted messages that could not be written to the log
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
         self._live: IncrementalLine | None = None
+        self._adopting: _Adoption | None = None  # a batch answer being taken (frames refolded into it)
+        self._live_overlap = 0  # frames in the live estimate that the batch's Estimate counts already
         self._since_batch: list[_Frame] = []  # line frames forwarded after the last batch snapshot
         self._waiting: collections.deque[_Frame] = collections.deque()  # frames waiting for joint states
+        self._ready: list[tuple[_Frame, int]] = []  # frames ready to fold, held under load (when ready, ns)
         # Arrival times of camera messages not yet in a published estimate: those the next batch solve
         # brings (index in the forwarded stream, ns), and line frames already folded in live (ns).
         self._batch_pending: list[tuple[int, int]] = []
@@ -133,6 +173,7 @@ class EyesyncService:
         # Log
         self._writer: LogWriter | None = None
         self._log_bytes = 0
+        self._last_log_ns = 0  # log_time of the last message logged
         self._log_opened = 0.0
         self._unflushed = 0
         self.log_path: Path | None = None
@@ -143,14 +184,24 @@ class EyesyncService:
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> "EyesyncService":
-        self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames))
+        self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames),
+                                   nice=self.cfg.batch_nice)
         self._replay_logs()
         if self.cfg.setup is not None and self.setup is None:
             self._ingest("setup", json.dumps(self.cfg.setup).encode(), time.time_ns())
         self._session = zenoh.open(self.cfg.zenoh.config())
         s, p, r = self._session, self.cfg.prefix, self.cfg.robot
         for topic in INPUT_TOPICS:
-            self._entities.append(s.declare_subscriber(key(p, r, topic), self._on_sample_for(topic)))
+            if topic == "joint_states":
+                # Joint states (1-5 kHz) wait in a Zenoh FIFO channel that the worker empties: a Python
+                # callback per sample took the GIL from the worker thousands of times a second (at 5x real
+                # time the frames queued behind them: latency p99 0.44 s). Full, it blocks Zenoh's reader,
+                # so the publisher's congestion control decides (nothing is dropped here).
+                sub = s.declare_subscriber(key(p, r, topic), zenoh.handlers.FifoChannel(self.cfg.queue_size))
+                self._joint_samples = sub.handler
+            else:
+                sub = s.declare_subscriber(key(p, r, topic), self._on_sample_for(topic))
+            self._entities.append(sub)
         self._publisher = s.declare_publisher(key(p, r, "estimate"))
         self._entities.append(self._publisher)
         self._entities.append(s.declare_queryable(key(p, r, "estimate"), self._on_estimate_query))
@@ -252,6 +303,10 @@ class EyesyncService:
     def _log(self, topic: str, payload: bytes, t_ns: int) -> None:
         if self.cfg.log_dir is None:
             return
+        # Camera messages are stamped when Zenoh hands them over, joint states when the worker takes them
+        # from their channel, so arrival times can step back a little; the log keeps them in the order the
+        # service took them (readers sort by log_time: a file must not start before its Setup).
+        t_ns = self._last_log_ns = max(t_ns, self._last_log_ns)
         if self._writer is not None and (self._log_bytes >= self.cfg.rotate_bytes
                                          or time.monotonic() - self._log_opened >= self.cfg.rotate_seconds):
             self._writer.close()
@@ -281,6 +336,7 @@ class EyesyncService:
                     self._replayed += 1
             self._forward()
         self._waiting.clear()  # replayed messages enter through the first batch solve
+        self._ready.clear()
         self._batch_pending.clear()
         self._batch_new_data = self._replayed > 0
         if self._replayed:
@@ -304,34 +360,33 @@ class EyesyncService:
             prof.dump_stats(str(self.cfg.profile))
 
     def _loop(self) -> None:
-        last_flush = last_publish = last_poll = 0.0
+        last_flush = last_publish = last_poll = last_adopt = 0.0
         last_request = -np.inf
         while True:
             stopping = self._stop.is_set()
             try:
-                deadline = time.monotonic() + 0.005
-                try:
-                    self._ingest(*self._queue.get(timeout=0.01))
-                    while time.monotonic() < deadline:
-                        self._ingest(*self._queue.get_nowait())
-                except queue.Empty:
-                    pass
+                self._take_messages()
                 self._forward()
                 self._fold_ready_frames()
                 now = time.monotonic()
+                if self._dirty and now - last_publish >= self.cfg.min_period:
+                    self._publish()
+                    last_publish = now
+                if not self._more_waiting or now - last_adopt >= 0.02:  # spare time, or every 20 ms under load
+                    self._continue_adoption(_ADOPT_BUDGET_S)
+                    last_adopt = now
                 # Each poll is a syscall that gives up the GIL (measured: ~1 ms to get it back at 5 kHz of
                 # callbacks); a batch answer comes every second or so, so 20 times a second is enough.
                 if now - last_poll >= 0.05:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
                         self._take_batch(got)
+                period = max(self.cfg.relinearize_period, self._batch_s[-1] / self.cfg.relinearize_duty
+                             if self._batch_s else 0.0)
                 if (self._batch_new_data and not self._relin.busy and self.setup is not None
-                        and now - last_request >= self.cfg.relinearize_period):
+                        and now - last_request >= period):
                     self._relin.request()
                     self._batch_new_data, last_request = False, now
-                if self._dirty and now - last_publish >= self.cfg.min_period:
-                    self._publish()
-                    last_publish = now
                 if self._unflushed and self._writer is not None and now - last_flush >= self.cfg.flush_period:
                     # A kill -9 loses at most the accepted messages of the last flush period.
                     self._writer.flush()
@@ -339,9 +394,55 @@ class EyesyncService:
                     last_flush = now
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
                 self._internal_error(err)
-            if stopping and self._queue.empty():
+            if stopping and self._queue.empty() and self._take_joint_states(time.monotonic() + 1.0) == 0:
                 break
         self._finish()
+
+    def _take_messages(self, budget_s: float = 0.005) -> None:
+        """Ingest what has arrived, for up to ``budget_s``: camera messages first, then the joint states.
+
+        In that order, a line frame finds the joint states that arrived with it. When nothing has arrived
+        the worker sleeps on the camera queue for up to 1 ms (joint states do not wake it).
+        """
+        deadline = time.monotonic() + budget_s
+        n, self._more_waiting = 0, False
+        try:
+            while time.monotonic() < deadline:
+                self._ingest(*self._queue.get_nowait())
+                n += 1
+        except queue.Empty:
+            pass
+        # Keeping up: stop at the joint state a waiting frame needs, to fold it first. Behind, frames are
+        # folded together anyway, and stopping would only cut the ingest into more passes.
+        n += self._take_joint_states(deadline, np.inf if self._behind else self._ready_at())
+        # Behind: the budget ran out with messages still waiting (the next pass then folds frames together).
+        self._more_waiting |= time.monotonic() >= deadline
+        self._behind = self._more_waiting
+        if n == 0:
+            try:
+                self._ingest(*self._queue.get(timeout=0.001))
+            except queue.Empty:
+                pass
+
+    def _take_joint_states(self, deadline: float, until_stamp: float = np.inf) -> int:
+        """Ingest the joint states waiting in Zenoh's channel; how many.
+
+        Until it is empty, ``deadline`` (monotonic s) or a joint state stamped ``until_stamp`` or later
+        (the one a waiting line frame needs: it is folded first, the rest of the backlog after).
+        """
+        if self._joint_samples is None:
+            return 0
+        n, recv = 0, self._joint_samples.try_recv
+        try:
+            while (sample := recv()) is not None:
+                self._ingest("joint_states", sample.payload.to_bytes(), time.time_ns())
+                n += 1
+                if self._joints.last_stamp >= until_stamp or (not n % 64 and time.monotonic() >= deadline):
+                    self._more_waiting = True
+                    break
+        except zenoh.ZError:  # "channel is empty and closed": the subscriber was undeclared (stop())
+            self._joint_samples = None
+        return n
 
     def _internal_error(self, err: Exception) -> None:
         """A bug in a pass of the worker: reported, the live estimate restarts from the last batch solve.
@@ -354,7 +455,7 @@ class EyesyncService:
         self._internal_errors[kind] = self._internal_errors.get(kind, 0) + 1
         with self._lock:
             self._last_error = f"internal error, live estimate reset to the last batch solve: {err!r}"
-        self._live, self._live_pending = None, []
+        self._live, self._live_pending, self._adopting, self._live_overlap = None, [], None, 0
         self._dirty = self._batch is not None
 
     def _finish(self) -> None:
@@ -368,47 +469,56 @@ class EyesyncService:
         if self._relin.busy:
             got = self._relin.wait(self.cfg.final_solve_timeout)
             if got is not None:
-                self._take_batch(got)
+                self._take_batch(got, final=True)
         if self._batch is None or self._batch.n_messages < self._relin.forwarded:
             self._relin.request()
             got = self._relin.wait(max(t_end - time.monotonic(), 0.0))
             if got is None:
                 log.warning("the final batch solve did not finish in %.0f s", self.cfg.final_solve_timeout)
             else:
-                self._take_batch(got)
+                self._take_batch(got, final=True)
         if self._dirty:
             self._publish()
 
     def _fold_ready_frames(self) -> None:
-        """Fold the line frames whose joint states have arrived into the live estimate."""
-        if not self._waiting:
+        """Fold the line frames whose joint states have arrived into the live estimate.
+
+        When the worker keeps up, each frame as soon as it is ready. Behind (messages left waiting), ready
+        frames are held until ``_COALESCE_FRAMES`` are ready or the first has been ready ``_COALESCE_S``:
+        a fold costs mostly per call (one frame ~2.2 ms, four ~3.2 ms), so one at a time at 5x real time
+        (250 a second) the worker fell further and further behind.
+        """
+        now_ns = time.time_ns()
+        if self._waiting:
+            lag = self._joints_needed_after()
+            last = self._joints.last_stamp
+            while self._waiting:
+                f = self._waiting[0]
+                if f.det.stamp + lag <= last:
+                    self._ready.append((self._waiting.popleft(), now_ns))
+                elif (now_ns - f.arrival_ns) * 1e-9 > self.cfg.max_frame_wait:
+                    self._waiting.popleft()  # the batch solve places it if its joint states come late
+                    self._frames["not_placed"] += 1
+                    self._batch_pending.append((f.index, f.arrival_ns))
+                else:
+                    break
+        if not self._ready:
             return
-        dt = self._live.anchor.state.dt if self._live is not None else 0.0
-        last = self._joints.last_stamp
-        step = 1e-3  # s, conservative guess of the joint sampling step when the window is short
-        if len(self._joints) > 10:
-            t, _ = self._joints.around(last, last, margin=10)
-            step = float(np.median(np.diff(t))) if len(t) > 2 else step
-        ready, now_ns = [], time.time_ns()
-        while self._waiting:
-            f = self._waiting[0]
-            if f.det.stamp + dt + _JOINTS_AFTER * step <= last:
-                ready.append(self._waiting.popleft())
-            elif (now_ns - f.arrival_ns) * 1e-9 > self.cfg.max_frame_wait:
-                self._waiting.popleft()  # the batch solve places it if its joint states come late
-                self._frames["not_placed"] += 1
-                self._batch_pending.append((f.index, f.arrival_ns))
-            else:
-                break
-        if not ready:
+        if (self._live is not None and self._behind and len(self._ready) < _COALESCE_FRAMES
+                and (now_ns - self._ready[0][1]) * 1e-9 < _COALESCE_S):
             return
-        if (self._live is not None and len(ready) < _COALESCE_FRAMES and self._queue.qsize() > _BACKLOG
-                and (now_ns - ready[0].arrival_ns) * 1e-9 < _COALESCE_S):
-            # Behind (messages queued): these wait to be folded with the next ready ones. A fold costs mostly
-            # per call (one frame ~2.5 ms, four ~3.2 ms), so under load batching keeps the worker from
-            # falling further behind; when it keeps up, each frame is folded as soon as it is ready.
-            self._waiting.extendleft(reversed(ready))
-            return
+        ready = [f for f, _ in self._ready[:_MAX_FOLD_FRAMES]]
+        del self._ready[:_MAX_FOLD_FRAMES]
+        if self._batch is not None and ready[0].index < self._batch.n_messages:
+            # Forwarded before the last batch snapshot, while they waited for their joint states: the batch
+            # used those it could place; the live estimate takes the others.
+            used = [_in_batch(f, self._batch) for f in ready]
+            if any(used):
+                self._live_pending.extend(f.arrival_ns for f, u in zip(ready, used) if u)
+                self._dirty = True
+                ready = [f for f, u in zip(ready, used) if not u]
+                if not ready:
+                    return
         if self._live is None:  # no line solution yet to fold them into: the next batch solve takes them
             self._batch_pending.extend((f.index, f.arrival_ns) for f in ready)
             return
@@ -422,37 +532,83 @@ class EyesyncService:
             return
         dt_s = time.perf_counter() - t0
         self._frame_update_s.extend([dt_s / len(ready)] * len(ready))
+
+        self._live_overlap += sum(f.index < self._batch.n_messages for f in ready) if self._batch else 0
         self._frames["folded"] += fold.used
         self._frames["waiting_for_batch"] += fold.waiting
         self._live_pending.extend(f.arrival_ns for f in ready)
         self._dirty = True
+        if self._adopting is not None:  # the batch answer being taken gets them too
+            self._adopting.redo.extend(f for f in ready if not _in_batch(f, self._adopting.got))
 
-    def _fold(self, frames: list[_Frame]):
-        a = self._live.anchor
+    def _joints_needed_after(self) -> float:
+        """s after a line frame's stamp up to which joint states must have arrived before it is folded."""
+        dt = self._live.anchor.state.dt if self._live is not None else 0.0
+        n = len(self._joints)
+        if n > 10 and abs(n - self._joint_step[0]) >= 100:  # the sampling step, again every 100 states
+            last = self._joints.last_stamp
+            t, _ = self._joints.around(last, last, margin=10)
+            if len(t) > 2:
+                self._joint_step = (n, float(np.median(np.diff(t))))
+        return dt + _JOINTS_AFTER * self._joint_step[1]
+
+    def _ready_at(self) -> float:
+        """The joint stamp at which the oldest waiting line frame can be folded (inf: none waits)."""
+        return self._waiting[0].det.stamp + self._joints_needed_after() if self._waiting else np.inf
+
+    def _fold(self, frames: list[_Frame], live: IncrementalLine | None = None):
+        live = self._live if live is None else live
+        a = live.anchor
         t = np.array([f.det.stamp for f in frames]) + a.state.dt
         joints = self._joints.around(float(t.min()), float(t.max()), margin=12)
         if len(joints[0]) < 12 or joints[0][0] > t.min() or joints[0][-1] < t.max():
             raise EyesyncError("joint states around a line frame fell out of the window")
-        return self._live.fold([f.det for f in frames], joints)
+        return live.fold([f.det for f in frames], joints)
 
-    def _take_batch(self, got: Solved) -> None:
+    def _take_batch(self, got: Solved, final: bool = False) -> None:
+        """Take a batch answer: its anchor replaces the live estimate once the frames since are folded in.
+
+        Those frames (placed after the batch's snapshot: at 5x real time, a solve's worth, ~200) are
+        linearized again at the new anchor, ``_REFOLD_CHUNK`` per worker pass (``_continue_adoption``),
+        while the old live estimate keeps taking and publishing new frames: done at once, that refold
+        held up every detection behind it by 30-80 ms. ``final``: the last solve of everything, taken
+        as it is (it skips the frames at the very end, as ``eyesync solve`` of the log does).
+        """
         self._batch_s.append(got.seconds)
         if got.error is not None:
             with self._lock:
                 self._last_error = got.error
             return
-        self._batch = got
-        self._since_batch = [f for f in self._since_batch if f.index >= got.n_messages]
-        self._live = IncrementalLine(got.anchor) if got.anchor is not None else None
-        # The frames after the snapshot that were already placed are linearized again at the new anchor.
-        waiting = {f.index for f in self._waiting}
-        redo = [f for f in self._since_batch if f.index not in waiting]
-        if self._live is not None and redo:
+        live = IncrementalLine(got.anchor) if got.anchor is not None else None
+        waiting = {f.index for f in self._waiting} | {f.index for f, _ in self._ready}
+        redo = collections.deque(f for f in self._since_batch if not _in_batch(f, got) and f.index not in waiting
+                                 and not (final and f.index < got.n_messages))
+        self._adopting = _Adoption(got, live, redo)  # a newer answer replaces one still being taken
+        self._continue_adoption(np.inf if final or self._live is None else _ADOPT_BUDGET_S)
+
+    def _continue_adoption(self, budget_s: float) -> None:
+        """Refold frames into the batch answer being taken for about ``budget_s``; switch to it when done."""
+        a = self._adopting
+        if a is None:
+            return
+        t0 = time.perf_counter()
+        while a.redo and a.live is not None:
+            chunk = [a.redo.popleft() for _ in range(min(_REFOLD_CHUNK, len(a.redo)))]
+            a.overlap += sum(f.index < a.got.n_messages for f in chunk)
             try:
-                self._fold(redo)
+                self._fold(chunk, a.live)
             except EyesyncError as err:
                 with self._lock:
                     self._last_error = f"live update: {err}"
+            if time.perf_counter() - t0 >= budget_s:
+                break
+        a.work_s += time.perf_counter() - t0
+        if a.redo and a.live is not None:
+            return
+        self._batch, self._live, self._adopting = a.got, a.live, None
+        self._live_overlap = a.overlap
+        self._since_batch = [f for f in self._since_batch if not _in_batch(f, a.got)]
+        self._adopt_s.append(a.work_s)
         self._dirty = True
 
     def _publish(self) -> None:
@@ -465,11 +621,12 @@ class EyesyncService:
         stats = dict(est.get("stats", {}))
         # Counts of what this estimate includes: the batch solve's, plus the line frames folded in since
         # (frames waiting for the next batch solve are not in it yet).
-        stats["line_detections"] = stats.get("line_detections", 0) + (self._live.frames if self._live else 0)
+        stats["line_detections"] = (stats.get("line_detections", 0)
+                                    + (self._live.frames - self._live_overlap if self._live else 0))
         stats["live"] = {"frames_folded_since_batch": self._live.frames if self._live else 0,
                          "batch_messages": self._batch.n_messages, "batch_seconds": round(self._batch.seconds, 3)}
         est = dict(est, stats=stats)
-        payload = json.dumps(est).encode()
+        payload = _dumps(est)
         now = time.time_ns()
         with self._lock:
             self._latest, self._latest_json, self._last_error = est, payload, None
@@ -507,11 +664,14 @@ class EyesyncService:
                 "batch_backlog": (self._relin.forwarded - (self._batch.n_messages if self._batch else 0)
                                   if self._relin else 0),
                 "replayed_from_logs": self._replayed,
-                "frames": dict(self._frames, waiting_for_joints=len(self._waiting)),
+                "frames": dict(self._frames, waiting_for_joints=len(self._waiting), held_to_fold=len(self._ready)),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
                 "frame_update_s": _percentiles(np.array(self._frame_update_s)),
                 "publish_s": _percentiles(np.array(self._publish_s)),
                 "batch_solve_s": _percentiles(np.array(self._batch_s)),
+                # the worker's time to take a batch answer: the frames since its snapshot folded again
+                "batch_adopt_s": _percentiles(np.array(self._adopt_s)),
+
                 "arrival_to_estimate_s": _percentiles(np.array(self._arrival_to_estimate_s)),
                 "last_error": self._last_error,
                 "internal_errors": dict(self._internal_errors),
@@ -532,6 +692,14 @@ class EyesyncService:
 
     def _on_status_query(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _dumps(obj: dict) -> bytes:
+    """JSON of an Estimate: orjson (~20 us; json.dumps took ~0.2 ms, at up to 250 estimates a second)."""
+    try:
+        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:  # a type orjson does not know: the standard encoder says what
+        return json.dumps(obj).encode()
 
 
 def _thread_cpu_s(tid: int | None) -> float | None:

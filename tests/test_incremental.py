@@ -185,3 +185,8 @@ def test_folding_more_frames_than_one_chunk_at_once(two_lap_log):
     assert fold.used == whole.frames > 7
     np.testing.assert_allclose(chunked.H, whole.H, rtol=1e-9, atol=1e-9 * np.abs(whole.H).max())
     np.testing.assert_allclose(chunked.step(), whole.step(), rtol=1e-7, atol=1e-13)
+    # What each published estimate uses: the step and the calibration block of the covariance in one go.
+    dx, cov9 = whole.step_and_covariance(9)
+    np.testing.assert_allclose(dx, whole.step(), rtol=1e-9, atol=1e-15)
+    full_cov = whole.covariance()[:9, :9]
+    np.testing.assert_allclose(cov9, full_cov, rtol=1e-8, atol=1e-10 * np.abs(full_cov).max())

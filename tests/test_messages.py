@@ -244,6 +244,56 @@ def test_joint_state_parses():
         m.position[0] = 1.0  # frozen all the way down
 
 
+def _outcome(topic: str, payload):
+    try:
+        m = parse(topic, payload)
+    except MessageError as e:
+        return ("rejected", e.reason)
+    return ("accepted", m.stamp, m.seq, m.position.tolist())
+
+
+def test_joint_state_fast_path_agrees_with_general_path():
+    # bytes take the orjson fast path; the same text as str takes the general one.
+    rng = np.random.default_rng(3)
+    good = good_joint_state()
+    texts = [
+        "[1]", "null", '"x"', "{}", '{"stamp": 1.5}', "{bad json", "\xff",
+        '{"stamp": 1e999, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": NaN, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 123456789012345678901234567890, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": -1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 9223372036854775808, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 1e400]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 123456789012345678901234567890]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, true]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, "0.6"]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6], "position": 3}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6], "extra": [1, 2]}',
+        '{"stamp": 2, "seq": 1, "position": [0, 0, 0, 0, 0, 1]}',
+        '{"stamp": 1e10, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": -9999999999.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 1.0, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": true, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 1, "position": [-0.0, 0.2, 0.3, 0.4, 0.5, 0.6]}',
+        '{"stamp": 1.5, "seq": 1, "position": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]} x',
+        "{" + '"a": ' * 1 + "[" * 3000 + "]" * 3000 + "}",
+    ]
+    for _ in range(300):  # random well-formed and mutated joint states
+        msg = copy.deepcopy(good)
+        msg["stamp"] = float(rng.uniform(-1e3, 1e3))
+        msg["seq"] = int(rng.integers(0, 2**40))
+        msg["position"] = rng.normal(size=6).tolist()
+        text = json.dumps(msg)
+        if rng.random() < 0.5:
+            i = int(rng.integers(len(text)))
+            text = text[:i] + str(rng.choice(list('0123456789.e-",[]{} tn'))) + text[i + 1:]
+        texts.append(text)
+    for text in texts:
+        assert _outcome("joint_states", text.encode()) == _outcome("joint_states", text), text
+
+
 def test_integral_float_seq_and_str_payload():
     m = parse("joint_states", json.dumps({**good_joint_state(), "seq": 3.0}))
     assert m.seq == 3 and isinstance(m.seq, int)

@@ -246,6 +246,12 @@ def _paced(session_factory, robot, messages, speed, between=lambda: None):
             time.sleep(0.3)
 
 
+def _all_taken(service, messages) -> bool:
+    """Every message published has been taken in (joint states wait in Zenoh's channel, uncounted)."""
+    st = service.status()
+    return sum(st["received"].values()) >= len(messages) and st["queue_depth"] == 0
+
+
 def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
     from simdata.line import LineScenario, simulate_line
 
@@ -265,7 +271,7 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
             _paced(lambda: zenoh.open(client.config()), "ln", messages, speed=3.0,
                    between=lambda: wait_for(lambda: (service.latest or {}).get("stats", {}).get("live", {})
                                             .get("batch_messages", 0) >= half, timeout=60))
-            assert wait_for(lambda: service.status()["queue_depth"] == 0)
+            assert wait_for(lambda: _all_taken(service, messages))
             status = fetch("ln", "eyesync", client, "status", session=s)
     final = service.latest
     assert status["frames"]["folded"] > 50, status["frames"]  # the later laps revisit the line the batch solves reconstructed
@@ -301,7 +307,6 @@ def test_worker_survives_an_internal_error_and_a_lost_log_folder(tmp_path, monke
     cfg = ServiceConfig(robot="err", zenoh=ZenohOptions(listen=[endpoint]), log_dir=log_dir, relinearize_period=0.2,
                         rotate_bytes=200_000)
     with EyesyncService(cfg) as service:
-        half = len(messages) // 2
 
         def lose_the_log_folder():
             for f in log_dir.iterdir():
@@ -310,7 +315,7 @@ def test_worker_survives_an_internal_error_and_a_lost_log_folder(tmp_path, monke
             log_dir.write_text("not a folder")  # the next rotation cannot create its file
 
         _paced(lambda: zenoh.open(client.config()), "err", messages, speed=3.0, between=lose_the_log_folder)
-        assert wait_for(lambda: service.status()["queue_depth"] == 0)
+        assert wait_for(lambda: _all_taken(service, messages))
         status = service.status()
         n_folded_at_end = status["frames"]["folded"]
     assert len(calls) > 20 and status["internal_errors"] == {"RuntimeError": 1}
