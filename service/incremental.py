@@ -59,6 +59,9 @@ _MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then
 # Frames folded into an anchor without line data (``LineAnchor.from_board``): linearized at dt = dz = da = 0,
 # good for the second or so until the first batch solve with lines; if that does not come, frames wait.
 _MAX_FRAMES_BEFORE_LINE_SOLVE = 250
+# Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
+JOINTS_AFTER = 6
+REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (16 take ~5 ms)
 
 
 def _polyfit(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
@@ -364,3 +367,35 @@ class IncrementalLine:
             if est.get(name, {}).get("value") is not None:
                 est[name] = {"value": float(v0 + dx[6 + i]), "sigma": float(np.sqrt(cov[6 + i, 6 + i]))}
         return est
+
+
+def joint_step(stamps: np.ndarray) -> float:
+    """The joint sampling step (s): median of the last 10 steps; 1 ms, a conservative guess, if fewer."""
+    return float(np.median(np.diff(stamps[-11:]))) if len(stamps) > 10 else 1e-3
+
+
+@dataclass
+class Refolded:
+    """The line frames after a batch solve's snapshot, folded at its anchor by the solver process."""
+    live: IncrementalLine
+    folded: list[int]  # their indices in the service's forwarded stream
+
+
+def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
+              joints: tuple[np.ndarray, np.ndarray]) -> tuple[IncrementalLine, list[int]]:
+    """A new anchor's live updater with the line frames it has not seen folded in.
+
+    ``frames``: (index in the service's stream, detection) of the frames the anchor's batch solve did not
+    use; those whose joint states have all arrived (``JOINTS_AFTER`` samples past ``stamp + dt``, the
+    service's rule) are folded, ``REFOLD_CHUNK`` at a time as the service would. Returns the updater
+    and the indices folded (the others the service folds when their joint states come).
+    """
+    live = IncrementalLine(anchor)
+    stamps = joints[0]
+    if len(stamps) < 2 * JOINTS_AFTER or not frames:
+        return live, []
+    lag = anchor.state.dt + JOINTS_AFTER * joint_step(stamps)
+    ready = sorted((f for f in frames if f[1].stamp + lag <= stamps[-1]), key=lambda f: f[0])
+    for a in range(0, len(ready), REFOLD_CHUNK):
+        live.fold([d for _, d in ready[a:a + REFOLD_CHUNK]], joints)
+    return live, [i for i, _ in ready]

@@ -4,17 +4,19 @@ GTSAM and numpy hold the GIL for a whole solve (shared/NOTES.md: Zenoh callbacks
 batch solve of minutes of data takes seconds; in a process of its own it neither blocks ingest nor
 shares a core with it. The child keeps an ``Estimator`` fed with every accepted message (the same
 ``Estimator.add`` as the batch command) and, when asked, solves everything it has and sends back the
-Estimate with the line linearization the live updates start from (``service/incremental.py``).
+Estimate with the line linearization the live updates start from (``service/incremental.py``), and
+the line frames that came after the solve's snapshot already folded in at it (``Refolded``).
 It runs niced (``nice``): when the machine is busy, the live updates come first.
 
 Protocol over one ``multiprocessing`` pipe: the parent sends ``("data", [(topic, payload), ...])`` and
 ``("solve", None)``; the child answers
-``("solved", n, estimate, anchor, seconds)`` or ``("failed", n, reason, seconds)``. The child exits when
+``("solved", n, estimate, anchor, seconds, refolded)`` or ``("failed", n, reason, seconds)``. The child exits when
 the pipe closes, so it dies with its parent even after a ``kill -9``.
 """
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import logging
 import os
@@ -30,6 +32,8 @@ from dataclasses import dataclass
 
 from factors.errors import EyesyncError
 from service.estimator import Estimator, EstimatorConfig
+from service.incremental import Refolded, refold_at
+from service.messages import LineDetection
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +45,7 @@ class Solved:
     anchor: object | None  # service.incremental.LineAnchor or None
     seconds: float
     error: str | None = None
+    refolded: Refolded | None = None  # (defined beside the live updater: this module runs as __main__)
 
 
 def _trim_heap() -> None:
@@ -58,28 +63,77 @@ def _child(conn: Connection, nice: int = 0) -> None:
     kind, config = conn.recv()
     estimator = Estimator(config)
     received = 0
+    # Line frames the next answer may have to fold in live, with their index in the stream.
+    recent: collections.deque[tuple[int, LineDetection]] = collections.deque()
+
+    def take(body) -> None:
+        nonlocal received
+        for topic, payload in body:
+            if estimator.add(topic, payload) and topic == "camera/line":
+                recent.append((received, estimator.lines[-1]))
+            received += 1
+
     while True:
         try:
             kind, body = conn.recv()
         except (EOFError, OSError):
             return
         if kind == "data":
-            for topic, payload in body:
-                estimator.add(topic, payload)
-            received += len(body)
+            take(body)
         elif kind == "solve":  # the pipe is ordered: every message forwarded before the request is in
             t0 = time.perf_counter()
+            n = received
             try:
                 est = estimator.solve()
-                conn.send(("solved", received, est, estimator.last_line_anchor, time.perf_counter() - t0))
+                anchor = estimator.last_line_anchor
+                seconds = time.perf_counter() - t0
+                stop = _take_pending(conn, take)
+                live = _refold(anchor, estimator, recent, n)
+                conn.send(("solved", n, est, anchor, seconds, live))
                 _trim_heap()
+                if stop:
+                    return
             except EyesyncError as err:
-                conn.send(("failed", received, str(err), time.perf_counter() - t0))
+                conn.send(("failed", n, str(err), time.perf_counter() - t0))
             except Exception as err:  # noqa: BLE001 - a solver bug must not end the service; it is reported
                 log.exception("batch solve failed")
-                conn.send(("failed", received, f"internal error in the batch solve: {err!r}", time.perf_counter() - t0))
+                conn.send(("failed", n, f"internal error in the batch solve: {err!r}", time.perf_counter() - t0))
         elif kind == "stop":
             return
+
+
+def _take_pending(conn: Connection, take) -> bool:
+    """Add the messages that arrived during a solve (the parent asks for no other solve meanwhile).
+
+    Returns whether a stop request came with them.
+    """
+    while conn.poll(0):
+        try:
+            kind, body = conn.recv()
+        except (EOFError, OSError):
+            return True
+        if kind == "data":
+            take(body)
+        elif kind == "stop":
+            return True
+    return False
+
+
+def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int) -> Refolded | None:
+    """The frames the solve of the first ``n`` messages did not use, folded at its anchor (in this process:
+    at 5x real time that was ~200 frames, 30-80 ms of the service's worker after each solve)."""
+    if anchor is None:
+        recent.clear()
+        return None
+    while recent and recent[0][0] < n and recent[0][1].stamp <= anchor.stamp_limit:
+        recent.popleft()  # in the solve (the frames come in stamp order, bar a few)
+    frames = [f for f in recent if f[0] >= n or f[1].stamp > anchor.stamp_limit]
+    try:
+        live, folded = refold_at(anchor, frames, (estimator.joints.stamps, estimator.joints.positions))
+    except EyesyncError as err:  # the service folds them itself
+        log.warning("refold at the new anchor failed: %s", err)
+        return None
+    return Refolded(live, folded)
 
 
 class Relinearizer:
@@ -140,9 +194,12 @@ class Relinearizer:
         except (EOFError, OSError):
             self.busy = False
             return Solved(self.forwarded, None, None, 0.0, error="the batch solver process ended")
+        except Exception as err:  # noqa: BLE001 - an answer that cannot be read is reported, not waited for
+            self.busy = False
+            return Solved(self.requested_n, None, None, 0.0, error=f"unreadable batch answer: {err!r}")
         self.busy = False
         if msg[0] == "solved":
-            return Solved(msg[1], msg[2], msg[3], msg[4])
+            return Solved(msg[1], msg[2], msg[3], msg[4], refolded=msg[5])
         return Solved(msg[1], None, None, msg[3], error=msg[2])
 
     def wait(self, timeout: float) -> Solved | None:

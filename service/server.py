@@ -37,7 +37,7 @@ import zenoh
 
 from factors.errors import EyesyncError
 from service.estimator import EstimatorConfig
-from service.incremental import IncrementalLine
+from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalLine
 from service.joint_buffer import JointWindow, SeqWindow
 from service.log import LogWriter, read_log
 from service.messages import JointState, LineDetection, MessageError, RejectionCounter, Setup, parse
@@ -46,16 +46,13 @@ from service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_i
 
 log = logging.getLogger(__name__)
 
-# Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
-_JOINTS_AFTER = 6
 # Under load (the last ingest pass left messages waiting) ready line frames are folded together: held
 # until _COALESCE_FRAMES are ready or the first has been ready for _COALESCE_S.
 _COALESCE_FRAMES = 2
 _COALESCE_S = 0.004
 _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when catching up
-# A batch answer's refold: _REFOLD_CHUNK frames per fold (16 take ~5 ms, 0.33 ms a frame), for about
-# _ADOPT_BUDGET_S per worker pass.
-_REFOLD_CHUNK = 12
+# A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
+# for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
 
 
@@ -106,6 +103,7 @@ class _Adoption:
     got: Solved
     live: IncrementalLine | None
     redo: collections.deque
+    done: set  # indices of the frames the solver process folded in already
     work_s: float = 0.0  # worker time spent on it so far
     overlap: int = 0  # frames refolded that its Estimate counts already (the batch skipped them)
 
@@ -159,6 +157,7 @@ class EyesyncService:
         self._live: IncrementalLine | None = None
         self._adopting: _Adoption | None = None  # a batch answer being taken (frames refolded into it)
         self._live_overlap = 0  # frames in the live estimate that the batch's Estimate counts already
+        self._in_live: set[int] = set()  # frames the solver process folded into the live estimate
         self._since_batch: list[_Frame] = []  # line frames forwarded after the last batch snapshot
         self._waiting: collections.deque[_Frame] = collections.deque()  # frames waiting for joint states
         self._ready: list[tuple[_Frame, int]] = []  # frames ready to fold, held under load (when ready, ns)
@@ -455,7 +454,7 @@ class EyesyncService:
         self._internal_errors[kind] = self._internal_errors.get(kind, 0) + 1
         with self._lock:
             self._last_error = f"internal error, live estimate reset to the last batch solve: {err!r}"
-        self._live, self._live_pending, self._adopting, self._live_overlap = None, [], None, 0
+        self._live, self._live_pending, self._adopting, self._live_overlap, self._in_live = None, [], None, 0, set()
         self._dirty = self._batch is not None
 
     def _finish(self) -> None:
@@ -509,10 +508,10 @@ class EyesyncService:
             return
         ready = [f for f, _ in self._ready[:_MAX_FOLD_FRAMES]]
         del self._ready[:_MAX_FOLD_FRAMES]
-        if self._batch is not None and ready[0].index < self._batch.n_messages:
+        if self._batch is not None and (ready[0].index < self._batch.n_messages or self._in_live):
             # Forwarded before the last batch snapshot, while they waited for their joint states: the batch
-            # used those it could place; the live estimate takes the others.
-            used = [_in_batch(f, self._batch) for f in ready]
+            # used those it could place; the solver process may have folded others in already.
+            used = [_in_batch(f, self._batch) or f.index in self._in_live for f in ready]
             if any(used):
                 self._live_pending.extend(f.arrival_ns for f, u in zip(ready, used) if u)
                 self._dirty = True
@@ -539,7 +538,8 @@ class EyesyncService:
         self._live_pending.extend(f.arrival_ns for f in ready)
         self._dirty = True
         if self._adopting is not None:  # the batch answer being taken gets them too
-            self._adopting.redo.extend(f for f in ready if not _in_batch(f, self._adopting.got))
+            a = self._adopting
+            a.redo.extend(f for f in ready if not _in_batch(f, a.got) and f.index not in a.done)
 
     def _joints_needed_after(self) -> float:
         """s after a line frame's stamp up to which joint states must have arrived before it is folded."""
@@ -550,7 +550,7 @@ class EyesyncService:
             t, _ = self._joints.around(last, last, margin=10)
             if len(t) > 2:
                 self._joint_step = (n, float(np.median(np.diff(t))))
-        return dt + _JOINTS_AFTER * self._joint_step[1]
+        return dt + JOINTS_AFTER * self._joint_step[1]
 
     def _ready_at(self) -> float:
         """The joint stamp at which the oldest waiting line frame can be folded (inf: none waits)."""
@@ -568,22 +568,27 @@ class EyesyncService:
     def _take_batch(self, got: Solved, final: bool = False) -> None:
         """Take a batch answer: its anchor replaces the live estimate once the frames since are folded in.
 
-        Those frames (placed after the batch's snapshot: at 5x real time, a solve's worth, ~200) are
-        linearized again at the new anchor, ``_REFOLD_CHUNK`` per worker pass (``_continue_adoption``),
-        while the old live estimate keeps taking and publishing new frames: done at once, that refold
-        held up every detection behind it by 30-80 ms. ``final``: the last solve of everything, taken
-        as it is (it skips the frames at the very end, as ``eyesync solve`` of the log does).
+        The solver process folds in the frames it has when it answers (``Relinearizer``: at 5x real time
+        ~200, 30-80 ms of this worker when it did it); the few forwarded since are folded here,
+        ``REFOLD_CHUNK`` per worker pass (``_continue_adoption``), while the old live estimate keeps taking
+        and publishing new frames. ``final``: the last solve of everything, taken as it is (it skips the
+        frames at the very end, as ``eyesync solve`` of the log does).
         """
         self._batch_s.append(got.seconds)
         if got.error is not None:
             with self._lock:
                 self._last_error = got.error
             return
-        live = IncrementalLine(got.anchor) if got.anchor is not None else None
+        done: set[int] = set()
+        if got.refolded is not None and not final:  # the solver process folded those it had already
+            live, done = got.refolded.live, set(got.refolded.folded)
+        else:
+            live = IncrementalLine(got.anchor) if got.anchor is not None else None
         waiting = {f.index for f in self._waiting} | {f.index for f, _ in self._ready}
         redo = collections.deque(f for f in self._since_batch if not _in_batch(f, got) and f.index not in waiting
-                                 and not (final and f.index < got.n_messages))
-        self._adopting = _Adoption(got, live, redo)  # a newer answer replaces one still being taken
+                                 and f.index not in done and not (final and f.index < got.n_messages))
+        # a newer answer replaces one still being taken
+        self._adopting = _Adoption(got, live, redo, done, overlap=sum(i < got.n_messages for i in done))
         self._continue_adoption(np.inf if final or self._live is None else _ADOPT_BUDGET_S)
 
     def _continue_adoption(self, budget_s: float) -> None:
@@ -593,7 +598,7 @@ class EyesyncService:
             return
         t0 = time.perf_counter()
         while a.redo and a.live is not None:
-            chunk = [a.redo.popleft() for _ in range(min(_REFOLD_CHUNK, len(a.redo)))]
+            chunk = [a.redo.popleft() for _ in range(min(REFOLD_CHUNK, len(a.redo)))]
             a.overlap += sum(f.index < a.got.n_messages for f in chunk)
             try:
                 self._fold(chunk, a.live)
@@ -606,7 +611,7 @@ class EyesyncService:
         if a.redo and a.live is not None:
             return
         self._batch, self._live, self._adopting = a.got, a.live, None
-        self._live_overlap = a.overlap
+        self._live_overlap, self._in_live = a.overlap, a.done
         self._since_batch = [f for f in self._since_batch if not _in_batch(f, a.got)]
         self._adopt_s.append(a.work_s)
         self._dirty = True
