@@ -21,16 +21,13 @@ import ctypes
 import logging
 import os
 import pickle
-import queue
-import socket
-import subprocess
 import sys
-import threading
 import time
 from multiprocessing.connection import Connection
 from dataclasses import dataclass
 
 from factors.errors import EyesyncError
+from service.child_process import ChildProcess
 from service.estimator import Estimator, EstimatorConfig
 from service.incremental import Refolded, refold_at
 from service.messages import LineDetection
@@ -140,57 +137,30 @@ class Relinearizer:
     """Handle on the solver process. ``feed`` messages, ``request`` a solve, ``poll`` for its answer."""
 
     def __init__(self, config: EstimatorConfig, nice: int = 0):
-        # A fresh interpreter on ``python -m`` (not multiprocessing's spawn, which imports the parent's
-        # __main__ again and so runs any unguarded script twice), talking over a socket pair.
-        mine, theirs = socket.socketpair()
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-        self._proc = subprocess.Popen([sys.executable, "-m", "service.relinearizer", str(theirs.fileno()), str(int(nice))],
-                                      pass_fds=(theirs.fileno(),), env=env)
-        theirs.close()
-        self._sock = mine
-        self._conn = Connection(os.dup(mine.fileno()))
-        # Sends go through a thread of their own: while the child solves it reads nothing, the socket
-        # fills, and a send from the worker would block it; the worker must stay free to read the answer
-        # (a blocked send on each side was a deadlock).
-        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self._sender = threading.Thread(target=self._send_loop, name="eyesync-batch-feed", daemon=True)
-        self._sender.start()
-        self._outbox.put(("config", config))
+        self._child = ChildProcess("service.relinearizer", [int(nice)], name="batch")
+        self._child.send(("config", config))
         self.forwarded = 0
         self.busy = False  # a solve was requested and has not answered yet
         self.requested_n = 0
-
-    def _send_loop(self) -> None:
-        while True:
-            item = self._outbox.get()
-            if item is None:
-                return
-            try:
-                if isinstance(item, bytes):
-                    self._conn.send_bytes(item)
-                else:
-                    self._conn.send(item)
-            except OSError:
-                return  # the child is gone; poll() reports nothing more
 
     def feed(self, messages: list[tuple[str, bytes]]) -> None:
         if messages:
             # Pickled now: while the child solves (seconds), what waits here is one compact bytes object per
             # batch, not a tuple and a bytes object per message (half the memory of a backlog).
-            self._outbox.put(pickle.dumps(("data", messages), protocol=pickle.HIGHEST_PROTOCOL))
+            self._child.send(pickle.dumps(("data", messages), protocol=pickle.HIGHEST_PROTOCOL))
             self.forwarded += len(messages)
 
     def request(self) -> None:
         """Ask for a solve of everything forwarded so far (one at a time)."""
         if not self.busy:
-            self._outbox.put(("solve", None))
+            self._child.send(("solve", None))
             self.busy, self.requested_n = True, self.forwarded
 
     def poll(self, timeout: float = 0.0) -> Solved | None:
-        if not self.busy or not self._conn.poll(timeout):
+        if not self.busy or not self._child.poll(timeout):
             return None
         try:
-            msg = self._conn.recv()
+            msg = self._child.recv()
         except (EOFError, OSError):
             self.busy = False
             return Solved(self.forwarded, None, None, 0.0, error="the batch solver process ended")
@@ -208,19 +178,10 @@ class Relinearizer:
 
     @property
     def pid(self) -> int | None:
-        return self._proc.pid
+        return self._child.pid
 
     def close(self) -> None:
-        self._outbox.put(("stop", None))
-        self._outbox.put(None)
-        self._sender.join(timeout=5)
-        self._conn.close()
-        self._sock.close()
-        try:
-            self._proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
+        self._child.close(("stop", None))
 
 
 if __name__ == "__main__":

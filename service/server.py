@@ -39,7 +39,8 @@ from factors.errors import EyesyncError
 from service.estimator import EstimatorConfig
 from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalLine
 from service.joint_buffer import JointWindow, SeqWindow
-from service.log import LogWriter, read_log
+from service.log import read_log
+from service.log_process import LogProcess
 from service.messages import JointState, LineDetection, MessageError, RejectionCounter, Setup, parse
 from service.relinearizer import Relinearizer, Solved
 from service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key
@@ -169,13 +170,10 @@ class EyesyncService:
         self._dirty = False  # a published estimate is due
         self._batch_new_data = False  # camera data since the last batch request
         self._relin: Relinearizer | None = None
-        # Log
-        self._writer: LogWriter | None = None
-        self._log_bytes = 0
+        # Log (written by a process of its own: service/log_process.py)
+        self._logp: LogProcess | None = None
+        self._log_out: list[tuple[str, bytes, int]] = []  # accepted messages not yet sent to it
         self._last_log_ns = 0  # log_time of the last message logged
-        self._log_opened = 0.0
-        self._unflushed = 0
-        self.log_path: Path | None = None
         self._session = None
         self._entities: list = []
         self._worker: threading.Thread | None = None
@@ -185,6 +183,9 @@ class EyesyncService:
     def start(self) -> "EyesyncService":
         self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames),
                                    nice=self.cfg.batch_nice)
+        if self.cfg.log_dir is not None:  # first: it waits for a killed predecessor's log to be finished
+            self._logp = LogProcess(self.cfg.log_dir, self.cfg.robot, self.cfg.rotate_bytes, self.cfg.rotate_seconds,
+                                    self.cfg.flush_period)
         self._replay_logs()
         if self.cfg.setup is not None and self.setup is None:
             self._ingest("setup", json.dumps(self.cfg.setup).encode(), time.time_ns())
@@ -225,8 +226,9 @@ class EyesyncService:
                 pass
         if self._worker is not None:
             self._worker.join()
-        if self._writer is not None:
-            self._writer.close()
+        if self._logp is not None:
+            self._logp.close()
+            self._count_log_errors(0)
         if self._relin is not None:
             self._relin.close()
         try:
@@ -275,16 +277,12 @@ class EyesyncService:
             self.rejections.add(topic, err)
             return False
         self._accepted[topic] += 1
-        if log_it:
-            try:
-                self._log(topic, payload, t_ns)
-            except OSError as err:  # disk full, folder gone: the message is still used; the error is reported
-                if not self._log_errors:
-                    log.error("cannot write the log (%s); retrying with a new file, further errors only counted", err)
-                self._log_errors += 1
-                with self._lock:
-                    self._last_error = f"log: {err}"
-                self._writer = None
+        if log_it and self._logp is not None:
+            # Camera messages are stamped when Zenoh hands them over, joint states when the worker takes
+            # them from their channel, so arrival times can step back a little; the log keeps them in the
+            # order the service took them (readers sort by log_time: a file must not start before its Setup).
+            self._last_log_ns = max(t_ns, self._last_log_ns)
+            self._log_out.append((topic, payload, self._last_log_ns))
         index = self._relin.forwarded + len(self._outbox)
         self._outbox.append((topic, payload))
         if isinstance(msg, JointState):
@@ -298,31 +296,6 @@ class EyesyncService:
             else:
                 self._batch_pending.append((index, t_ns))
         return True
-
-    def _log(self, topic: str, payload: bytes, t_ns: int) -> None:
-        if self.cfg.log_dir is None:
-            return
-        # Camera messages are stamped when Zenoh hands them over, joint states when the worker takes them
-        # from their channel, so arrival times can step back a little; the log keeps them in the order the
-        # service took them (readers sort by log_time: a file must not start before its Setup).
-        t_ns = self._last_log_ns = max(t_ns, self._last_log_ns)
-        if self._writer is not None and (self._log_bytes >= self.cfg.rotate_bytes
-                                         or time.monotonic() - self._log_opened >= self.cfg.rotate_seconds):
-            self._writer.close()
-            self._writer = None
-        if self._writer is None:
-            self.cfg.log_dir.mkdir(parents=True, exist_ok=True)
-            existing = sorted(self.cfg.log_dir.glob(f"{self.cfg.robot}-*.mcap"))
-            n = int(existing[-1].stem.rsplit("-", 1)[1]) + 1 if existing else 0
-            self.log_path = self.cfg.log_dir / f"{self.cfg.robot}-{n:04d}.mcap"
-            self._writer = LogWriter(self.log_path)
-            self._log_bytes, self._log_opened = 0, time.monotonic()
-            # Each file stands alone: it starts with the Setup in force.
-            if self.setup is not None and topic != "setup":
-                self._writer.write("setup", self.setup.raw, t_ns)
-        self._writer.write(topic, payload, t_ns)
-        self._log_bytes += len(payload)
-        self._unflushed += 1
 
     def _replay_logs(self) -> None:
         if self.cfg.log_dir is None or not self.cfg.log_dir.is_dir():
@@ -344,6 +317,25 @@ class EyesyncService:
     def _forward(self) -> None:
         self._relin.feed(self._outbox)
         self._outbox = []
+        if self._logp is not None:
+            self._logp.write(self._log_out)
+            self._log_out = []
+
+    def _count_log_errors(self, lost: int) -> None:
+        """Messages the log process could not write (disk full, folder gone): still used, reported."""
+        lost += self._logp.poll() if self._logp is not None else 0
+        if lost:
+            if not self._log_errors:
+                log.error("cannot write the log (%s); retrying with a new file, further errors only counted",
+                          self._logp.last_error)
+            self._log_errors += lost
+            with self._lock:
+                self._last_error = self._logp.last_error
+
+    @property
+    def log_path(self) -> Path | None:
+        """The log file written last."""
+        return self._logp.path if self._logp is not None else None
 
     # -- estimation --------------------------------------------------------------------------------
 
@@ -359,7 +351,7 @@ class EyesyncService:
             prof.dump_stats(str(self.cfg.profile))
 
     def _loop(self) -> None:
-        last_flush = last_publish = last_poll = last_adopt = 0.0
+        last_publish = last_poll = last_adopt = 0.0
         last_request = -np.inf
         while True:
             stopping = self._stop.is_set()
@@ -380,17 +372,13 @@ class EyesyncService:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
                         self._take_batch(got)
+                    self._count_log_errors(0)
                 period = max(self.cfg.relinearize_period, self._batch_s[-1] / self.cfg.relinearize_duty
                              if self._batch_s else 0.0)
                 if (self._batch_new_data and not self._relin.busy and self.setup is not None
                         and now - last_request >= period):
                     self._relin.request()
                     self._batch_new_data, last_request = False, now
-                if self._unflushed and self._writer is not None and now - last_flush >= self.cfg.flush_period:
-                    # A kill -9 loses at most the accepted messages of the last flush period.
-                    self._writer.flush()
-                    self._unflushed = 0
-                    last_flush = now
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
                 self._internal_error(err)
             if stopping and self._queue.empty() and self._take_joint_states(time.monotonic() + 1.0) == 0:
@@ -460,8 +448,6 @@ class EyesyncService:
     def _finish(self) -> None:
         """The last batch solve of everything: the final Estimate equals ``eyesync solve`` of the log."""
         self._forward()
-        if self._writer is not None:
-            self._writer.flush()
         if self.setup is None:
             return
         t_end = time.monotonic() + self.cfg.final_solve_timeout
