@@ -36,6 +36,8 @@ from service.log import LogError, LogWriter
 
 log = logging.getLogger(__name__)
 
+_NICE = 5
+
 
 class LogProcess:
     """Handle on the log writer. ``write`` records, ``poll`` its reports, ``close``."""
@@ -162,6 +164,8 @@ class _RotatingLog:
 
 def _child(conn: Connection, log_dir: Path, robot: str, rotate_bytes: int, rotate_seconds: float,
            flush_period: float) -> None:
+    os.nice(_NICE)  # nothing here waits on it but the disk: the live updates come first
+
     def report(msg) -> None:
         try:
             conn.send(msg)

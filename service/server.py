@@ -385,7 +385,7 @@ class EyesyncService:
                 break
         self._finish()
 
-    def _take_messages(self, budget_s: float = 0.005) -> None:
+    def _take_messages(self, budget_s: float = 0.002) -> None:
         """Ingest what has arrived, for up to ``budget_s``: camera messages first, then the joint states.
 
         In that order, a line frame finds the joint states that arrived with it. When nothing has arrived
