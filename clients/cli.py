@@ -243,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds between published estimates (default 0: after every update)")
     sv.add_argument("--relinearize-period", type=float, default=1.0,
                     help="seconds between the starts of two background batch solves")
-    sv.add_argument("--relinearize-duty", type=float, default=0.5,
+    sv.add_argument("--relinearize-duty", type=float, default=0.33,
                     help="at most this fraction of the time in background batch solves (0-1]")
     sv.add_argument("--batch-nice", type=int, default=5,
                     help="niceness of the background batch solver process (live updates first)")

@@ -382,15 +382,17 @@ class Refolded:
 
 
 def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
-              joints: tuple[np.ndarray, np.ndarray]) -> tuple[IncrementalLine, list[int]]:
+              joints: tuple[np.ndarray, np.ndarray], live: IncrementalLine | None = None
+              ) -> tuple[IncrementalLine, list[int]]:
     """A new anchor's live updater with the line frames it has not seen folded in.
 
     ``frames``: (index in the service's stream, detection) of the frames the anchor's batch solve did not
-    use; those whose joint states have all arrived (``JOINTS_AFTER`` samples past ``stamp + dt``, the
-    service's rule) are folded, ``REFOLD_CHUNK`` at a time as the service would. Returns the updater
-    and the indices folded (the others the service folds when their joint states come).
+    use (and ``live``, if given, has not folded yet); those whose joint states have all arrived
+    (``JOINTS_AFTER`` samples past ``stamp + dt``, the service's rule) are folded, ``REFOLD_CHUNK`` at a
+    time as the service would. Returns the updater and the indices folded now (the others the service
+    folds when their joint states come).
     """
-    live = IncrementalLine(anchor)
+    live = IncrementalLine(anchor) if live is None else live
     stamps = joints[0]
     if len(stamps) < 2 * JOINTS_AFTER or not frames:
         return live, []

@@ -86,6 +86,11 @@ def _child(conn: Connection, nice: int = 0) -> None:
                 seconds = time.perf_counter() - t0
                 stop = _take_pending(conn, take)
                 live = _refold(anchor, estimator, recent, n)
+                for _ in range(3):  # and those that came meanwhile: the service is left with a few
+                    if stop or live is None or not conn.poll(0):
+                        break
+                    stop = _take_pending(conn, take)
+                    live = _refold(anchor, estimator, recent, n, live)
                 conn.send(("solved", n, est, anchor, seconds, live))
                 _trim_heap()
                 if stop:
@@ -116,21 +121,25 @@ def _take_pending(conn: Connection, take) -> bool:
     return False
 
 
-def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int) -> Refolded | None:
-    """The frames the solve of the first ``n`` messages did not use, folded at its anchor (in this process:
-    at 5x real time that was ~200 frames, 30-80 ms of the service's worker after each solve)."""
+def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int,
+            done: Refolded | None = None) -> Refolded | None:
+    """The frames the solve of the first ``n`` messages did not use (and ``done`` has not folded yet),
+    folded at its anchor: in this process, not the service's worker (at 5x real time ~200-400 frames
+    after each solve, 30-80 ms of it)."""
     if anchor is None:
         recent.clear()
         return None
     while recent and recent[0][0] < n and recent[0][1].stamp <= anchor.stamp_limit:
         recent.popleft()  # in the solve (the frames come in stamp order, bar a few)
-    frames = [f for f in recent if f[0] >= n or f[1].stamp > anchor.stamp_limit]
+    seen = set(done.folded) if done is not None else set()
+    frames = [f for f in recent if (f[0] >= n or f[1].stamp > anchor.stamp_limit) and f[0] not in seen]
     try:
-        live, folded = refold_at(anchor, frames, (estimator.joints.stamps, estimator.joints.positions))
+        live, folded = refold_at(anchor, frames, (estimator.joints.stamps, estimator.joints.positions),
+                                 done.live if done is not None else None)
     except EyesyncError as err:  # the service folds them itself
         log.warning("refold at the new anchor failed: %s", err)
         return None
-    return Refolded(live, folded)
+    return Refolded(live, (done.folded if done is not None else []) + folded)
 
 
 class Relinearizer:

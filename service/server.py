@@ -68,7 +68,7 @@ class ServiceConfig:
     # At most this fraction of the time solving: a solve that took S s is followed by the next no sooner
     # than S / relinearize_duty after its start. The batch child then leaves the service's own process a
     # core on a 2-core machine (at 5x real time it solved back to back: 0.6 s solves every 0.8 s).
-    relinearize_duty: float = 0.5
+    relinearize_duty: float = 0.33
     # The batch child's niceness: on a busy machine its solves (a core for ~0.5 s each) starved the worker
     # (5x real time: clusters of frames 30-80 ms late). Mild, so that it still keeps up: at +10 it fell
     # behind in an hour-long run as fast as the service could take it (session 3).
