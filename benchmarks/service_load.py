@@ -43,8 +43,9 @@ child processes (its batch solver). The service is then stopped with SIGTERM
 minutes) of simulated data as fast as the service keeps up: the log once, then
 its line-following phase again and again with stamps and ``seq`` continued (an
 even number of laps starts and ends at rest at the same pose, so the joint
-stream stays continuous), pausing whenever the service's queue holds more than
-``--max-queue`` messages or its ``status`` does not answer (congestion control
+stream stays continuous), pausing whenever more than ``--max-queue`` messages
+published are not yet received (in Zenoh's channel or the service's queue), more
+than ``--max-batch-backlog`` wait for its batch solver, or its ``status`` does not answer (congestion control
 BLOCK: nothing may be lost); RSS is sampled against the simulated time
 published, and its growth is also given from the end of a warm-up (5 simulated
 minutes of the hour). Opt-in: it can take long.
@@ -253,9 +254,11 @@ def publisher_main(args) -> int:
                                                             status.get("batch_backlog", 0))
                     if progress is not None and progress != last_received:
                         last_received, last_change = progress, time.time()
-                    # The whole service keeps up: its queue, and what waits for the batch solver (which may be
+                    # The whole service keeps up: what it has not taken in yet (published, not received: in
+                    # Zenoh's channel or the service's queue), and what waits for the batch solver (which may be
                     # minutes behind when pushed faster than real time; its backlog is memory of the service).
-                    if (status is not None and status.get("queue_depth", 0) <= args.max_queue
+                    if (status is not None
+                            and sum(published.values()) - sum(status["received"].values()) <= args.max_queue
                             and status.get("batch_backlog", 0) <= args.max_batch_backlog):
                         break
                     if time.time() - last_change > args.stall_timeout:
@@ -852,7 +855,7 @@ def parse_args(argv):
     p.add_argument("--memory-minutes", type=float, help="instead: N simulated minutes, RSS against them")
     p.add_argument("--memory-speed", type=float, default=0.0,
                    help="memory run's replay speed cap (x real time; 0: as fast as the service keeps up)")
-    p.add_argument("--max-queue", type=int, default=5_000, help="memory run: pause while the queue holds more")
+    p.add_argument("--max-queue", type=int, default=5_000, help="memory run: pause while more published messages are not yet received")
     p.add_argument("--max-batch-backlog", type=int, default=100_000,
                    help="memory run: pause while more messages than this wait for the batch solver")
     p.add_argument("--json", type=Path, help=f"output (default {DEFAULT_JSON}, {DEFAULT_MEMORY_JSON} for the memory run)")

@@ -55,6 +55,7 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
+_FORWARD_PERIOD = 0.01  # s between hand-overs of accepted messages to the log and batch processes
 
 
 @dataclass
@@ -351,15 +352,19 @@ class EyesyncService:
             prof.dump_stats(str(self.cfg.profile))
 
     def _loop(self) -> None:
-        last_publish = last_poll = last_adopt = 0.0
+        last_publish = last_poll = last_adopt = last_forward = 0.0
         last_request = -np.inf
         while True:
             stopping = self._stop.is_set()
             try:
                 self._take_messages()
-                self._forward()
                 self._fold_ready_frames()
                 now = time.monotonic()
+                # The children get what was accepted every 10 ms: each hand-over wakes a sender thread,
+                # which takes the GIL from the worker.
+                if now - last_forward >= _FORWARD_PERIOD:
+                    self._forward()
+                    last_forward = now
                 if self._dirty and now - last_publish >= self.cfg.min_period:
                     self._publish()
                     last_publish = now
@@ -377,6 +382,7 @@ class EyesyncService:
                              if self._batch_s else 0.0)
                 if (self._batch_new_data and not self._relin.busy and self.setup is not None
                         and now - last_request >= period):
+                    self._forward()  # everything accepted so far is in the solve
                     self._relin.request()
                     self._batch_new_data, last_request = False, now
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
