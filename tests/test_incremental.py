@@ -190,3 +190,32 @@ def test_folding_more_frames_than_one_chunk_at_once(two_lap_log):
     np.testing.assert_allclose(dx, whole.step(), rtol=1e-9, atol=1e-15)
     full_cov = whole.covariance()[:9, :9]
     np.testing.assert_allclose(cov9, full_cov, rtol=1e-8, atol=1e-10 * np.abs(full_cov).max())
+
+
+def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(two_lap_log):
+    """What the solver process hands back with an answer: the frames after its snapshot, folded at it."""
+    from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, refold_at
+
+    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
+    cut = lines[int(len(lines) * 0.75)]
+    anchor_est = _estimator(two_lap_log[:cut])
+    anchor_est.solve()
+    anchor = anchor_est.last_line_anchor
+    full = _estimator(two_lap_log)
+    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
+    frames = list(enumerate(dets, start=cut))
+    # The joint states stop a little after the 20th frame: the frames past it must wait.
+    stamps, positions = full.joints.stamps, full.joints.positions
+    n = int(np.searchsorted(stamps, dets[20].stamp + anchor.state.dt)) + JOINTS_AFTER + 1
+    joints = (stamps[:n], positions[:n])
+    live, folded = refold_at(anchor, frames, joints)
+    assert 15 <= len(folded) <= 22 and folded == [i for i, _ in frames[:len(folded)]]
+    by_hand = IncrementalLine(anchor)
+    taken = [d for _, d in frames[:len(folded)]]
+    for a in range(0, len(taken), REFOLD_CHUNK):
+        by_hand.fold(taken[a:a + REFOLD_CHUNK], joints)
+    np.testing.assert_allclose(live.H, by_hand.H, rtol=1e-12, atol=1e-12 * np.abs(by_hand.H).max())
+    # Given the updater back, it folds only what it has not folded yet.
+    more, again = refold_at(anchor, [f for f in frames if f[0] not in set(folded)], (stamps, positions), live)
+    assert more is live and not set(again) & set(folded)
+    assert len(again) >= len(frames) - len(folded) - 2  # the last frames lack joint states after them
