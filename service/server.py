@@ -1,17 +1,20 @@
 """``eyesync serve``: the long-running service beside one robot.
 
-Three parts, so that no solve ever holds up ingest (docs/service.md):
+Four parts, so that neither a solve nor the disk ever holds up ingest (docs/service.md):
 
-- **Zenoh callbacks** only enqueue the raw payload: they must return at once.
+- **Zenoh** hands joint states to a FIFO channel the worker empties (no Python per sample on its
+  threads); camera and Setup messages to a callback that only enqueues the raw payload.
 - **The worker thread** validates each message at the boundary (``service.messages.parse``, duplicates
-  by ``seq``), counts rejections by reason, appends the accepted ones to the MCAP log (rotating files),
-  keeps a bounded window of joint states, and folds each line frame into the live estimate once the
-  joint states after its exposure have arrived (bounded wait): one linearization per frame at the last
-  batch solution (``service.incremental``). It publishes the Estimate after each update (rate-limited)
-  and answers ``get`` on ``estimate`` and ``status``.
+  by ``seq``), counts rejections by reason, keeps a bounded window of joint states, and folds each line
+  frame into the live estimate once the joint states after its exposure have arrived (bounded wait):
+  one linearization per frame at the last batch solution (``service.incremental``). It publishes the
+  Estimate after each update (rate-limited) and answers ``get`` on ``estimate`` and ``status``.
+- **The log process** (``service.log_process``) appends every accepted message to the MCAP log
+  (rotating files).
 - **The batch solve** runs in a child process (``service.relinearizer``) over every accepted message:
-  it is the periodic relinearization, and its answer replaces the live one whenever it arrives. Board
-  views enter the estimate this way (a handful of standing-still views; each needs its own flange pose).
+  it is the periodic relinearization, and its answer (with the frames since its snapshot folded in)
+  replaces the live one. Board views enter the estimate this way (a handful of standing-still views;
+  each needs its own flange pose).
 
 On start, the logs already in ``log_dir`` are replayed, so a restarted service resumes where it stopped.
 On SIGINT/SIGTERM (``stop()``): ingest stops, the queue is drained, a final batch solve of everything
@@ -146,11 +149,11 @@ class EyesyncService:
         self._accepted = {t: 0 for t in INPUT_TOPICS}
         self._dropped = 0
         self._replayed = 0
-        self._frame_update_s: collections.deque = collections.deque(maxlen=20_000)
-        self._publish_s: collections.deque = collections.deque(maxlen=20_000)
-        self._arrival_to_estimate_s: collections.deque = collections.deque(maxlen=20_000)
-        self._batch_s: collections.deque = collections.deque(maxlen=1000)
-        self._adopt_s: collections.deque = collections.deque(maxlen=1000)  # taking a batch answer (refold)
+        self._frame_update_s = _Recent(20_000)
+        self._publish_s = _Recent(20_000)
+        self._arrival_to_estimate_s = _Recent(20_000)
+        self._batch_s = _Recent(1000)
+        self._adopt_s = _Recent(1000)  # taking a batch answer (refold)
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
         self._internal_errors: dict[str, int] = {}
         self._log_errors = 0  # accepted messages that could not be written to the log
@@ -378,8 +381,8 @@ class EyesyncService:
                     if got is not None:
                         self._take_batch(got)
                     self._count_log_errors(0)
-                period = max(self.cfg.relinearize_period, self._batch_s[-1] / self.cfg.relinearize_duty
-                             if self._batch_s else 0.0)
+                period = max(self.cfg.relinearize_period, self._batch_s.last / self.cfg.relinearize_duty
+                             if len(self._batch_s) else 0.0)
                 if (self._batch_new_data and not self._relin.busy and self.setup is not None
                         and now - last_request >= period):
                     self._forward()  # everything accepted so far is in the solve
@@ -522,7 +525,8 @@ class EyesyncService:
             self._batch_pending.extend((f.index, f.arrival_ns) for f in ready)
             return
         dt_s = time.perf_counter() - t0
-        self._frame_update_s.extend([dt_s / len(ready)] * len(ready))
+        for _ in ready:
+            self._frame_update_s.append(dt_s / len(ready))
 
         self._live_overlap += sum(f.index < self._batch.n_messages for f in ready) if self._batch else 0
         self._frames["folded"] += fold.used
@@ -663,13 +667,13 @@ class EyesyncService:
                 "replayed_from_logs": self._replayed,
                 "frames": dict(self._frames, waiting_for_joints=len(self._waiting), held_to_fold=len(self._ready)),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
-                "frame_update_s": _percentiles(np.array(self._frame_update_s)),
-                "publish_s": _percentiles(np.array(self._publish_s)),
-                "batch_solve_s": _percentiles(np.array(self._batch_s)),
+                "frame_update_s": _percentiles(self._frame_update_s.values()),
+                "publish_s": _percentiles(self._publish_s.values()),
+                "batch_solve_s": _percentiles(self._batch_s.values()),
                 # the worker's time to take a batch answer: the frames since its snapshot folded again
-                "batch_adopt_s": _percentiles(np.array(self._adopt_s)),
+                "batch_adopt_s": _percentiles(self._adopt_s.values()),
 
-                "arrival_to_estimate_s": _percentiles(np.array(self._arrival_to_estimate_s)),
+                "arrival_to_estimate_s": _percentiles(self._arrival_to_estimate_s.values()),
                 "last_error": self._last_error,
                 "internal_errors": dict(self._internal_errors),
                 "log_errors": self._log_errors,
@@ -689,6 +693,32 @@ class EyesyncService:
 
     def _on_status_query(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+class _Recent:
+    """The last ``n`` samples in a numpy ring: status percentiles without a copy into an array (a deque
+    of 20 000 floats took ~1.6 ms to convert, the GIL held, three of them per status query)."""
+
+    def __init__(self, n: int):
+        self._x = np.empty(n)
+        self._i = 0
+        self._full = False
+
+    def append(self, v: float) -> None:
+        self._x[self._i] = v
+        self._i += 1
+        if self._i == len(self._x):
+            self._i, self._full = 0, True
+
+    def __len__(self) -> int:
+        return len(self._x) if self._full else self._i
+
+    @property
+    def last(self) -> float:
+        return float(self._x[self._i - 1])
+
+    def values(self) -> np.ndarray:
+        return self._x if self._full else self._x[:self._i]
 
 
 def _dumps(obj: dict) -> bytes:
