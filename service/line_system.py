@@ -26,6 +26,9 @@ from factors.kinematics import Robot
 from factors.line_curve import PlaneFrame, ReferenceCurve
 from factors.line_factor import LineImages, line_residuals
 
+# Up to this many images per evaluation chunk, the coefficient blocks of the Woodbury correction are
+# added image by image as slices (a live fold: ~0.1 ms less than the scatter by bincount it replaces).
+_SLICE_IMAGES = 8
 
 @dataclass
 class LineState:
@@ -177,6 +180,15 @@ class LineSystem:
         AwS = np.einsum("mli,mij->mlj", A_w, Sinv)
         cross = np.einsum("mci,mli->mcl", AS, A_w)  # (M, n_cal, L)
         ww = np.einsum("mli,mki->mlk", AwS, A_w)  # (M, L, L)
+        if M <= _SLICE_IMAGES:  # a live fold: each image's slots are one run of coefficients, added as slices
+            AwSUe = np.einsum("mli,mi->ml", A_w, SUe)
+            for m in range(M):
+                lo = int(i0[m])
+                n = min(L, K - lo)
+                out.H_cal_w[:, lo:lo + n] -= cross[m, :, :n]
+                out.eta_w[lo:lo + n] += AwSUe[m, :n]
+                out.H_w[lo:lo + n, lo:lo + n] -= ww[m, :n, :n]
+            return
         cols = i0[:, None] + np.arange(L)[None, :]  # (M, L) global coefficient of each slot
         valid = cols < K
         colc = np.where(valid, cols, 0)

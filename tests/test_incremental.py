@@ -219,3 +219,28 @@ def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(two_lap
     more, again = refold_at(anchor, [f for f in frames if f[0] not in set(folded)], (stamps, positions), live)
     assert more is live and not set(again) & set(folded)
     assert len(again) >= len(frames) - len(folded) - 2  # the last frames lack joint states after them
+
+
+def test_few_images_add_their_coefficient_blocks_as_slices(two_lap_log, monkeypatch):
+    """The live fold's slice path of the joint-noise correction equals the batch's scatter."""
+    import service.line_system as line_system
+
+    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
+    cut = lines[int(len(lines) * 0.75)]
+    anchor_est = _estimator(two_lap_log[:cut])
+    anchor_est.solve()
+    full = _estimator(two_lap_log)
+    joints = (full.joints.stamps, full.joints.positions)
+    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
+
+    def folded() -> IncrementalLine:
+        live = IncrementalLine(anchor_est.last_line_anchor)
+        for a in range(0, 24, 3):  # 3 images a fold
+            live.fold(dets[a:a + 3], joints)
+        return live
+
+    sliced = folded()
+    monkeypatch.setattr(line_system, "_SLICE_IMAGES", 0)
+    scattered = folded()
+    np.testing.assert_allclose(sliced.H, scattered.H, rtol=1e-12, atol=1e-12 * np.abs(scattered.H).max())
+    np.testing.assert_allclose(sliced.eta, scattered.eta, rtol=1e-12, atol=1e-12 * np.abs(scattered.eta).max())
