@@ -856,7 +856,10 @@ def parse_args(argv):
     p.add_argument("--memory-speed", type=float, default=0.0,
                    help="memory run's replay speed cap (x real time; 0: as fast as the service keeps up)")
     p.add_argument("--max-queue", type=int, default=5_000, help="memory run: pause while more published messages are not yet received")
-    p.add_argument("--max-batch-backlog", type=int, default=100_000,
+    # At real time the batch solver is behind by at most a solve period's messages (a 15 000-frame window
+    # solves in ~7 s; at duty 0.33 the next starts ~22 s later: ~23k messages at 1 kHz); pushed faster, the
+    # service would hold whatever the pacing allows, which is then what the memory run measures.
+    p.add_argument("--max-batch-backlog", type=int, default=30_000,
                    help="memory run: pause while more messages than this wait for the batch solver")
     p.add_argument("--json", type=Path, help=f"output (default {DEFAULT_JSON}, {DEFAULT_MEMORY_JSON} for the memory run)")
     p.add_argument("--workdir", type=Path, help="keep the generated log and service logs here (default: a temp dir)")
