@@ -26,6 +26,26 @@ def _estimator(messages):
     return est
 
 
+@dataclasses.dataclass
+class _Cut:
+    """A batch solve of the first 75 % of the two-lap log, and the line frames after it."""
+    cut: int  # index of the first message after the solve's snapshot
+    anchor: object  # LineAnchor
+    joints: tuple  # every joint state of the log (stamps, positions)
+    dets: list  # the line detections after the cut
+
+
+@pytest.fixture(scope="module")
+def three_quarters(two_lap_log) -> _Cut:
+    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
+    cut = lines[int(len(lines) * 0.75)]
+    anchor_est = _estimator(two_lap_log[:cut])
+    anchor_est.solve()
+    full = _estimator(two_lap_log)
+    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
+    return _Cut(cut, anchor_est.last_line_anchor, (full.joints.stamps, full.joints.positions), dets)
+
+
 def test_folded_frames_match_the_batch_solve_within_a_tenth_sigma(two_lap_log):
     lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
     cut = lines[int(len(lines) * 0.75)]
@@ -168,16 +188,9 @@ def test_summary_factor_is_the_frames_quadratic():
     assert_jacobians_match(f, values(np.zeros(9)))
 
 
-def test_folding_more_frames_than_one_chunk_at_once(two_lap_log):
+def test_folding_more_frames_than_one_chunk_at_once(three_quarters):
     """A new anchor refolds every frame since its snapshot in one call: more images than one evaluation chunk."""
-    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
-    cut = lines[int(len(lines) * 0.75)]
-    anchor_est = _estimator(two_lap_log[:cut])
-    anchor_est.solve()
-    anchor = anchor_est.last_line_anchor
-    full = _estimator(two_lap_log)
-    joints = (full.joints.stamps, full.joints.positions)
-    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
+    anchor, joints, dets = three_quarters.anchor, three_quarters.joints, three_quarters.dets
     whole = IncrementalLine(anchor)
     whole.fold(dets, joints)
     chunked = IncrementalLine(dataclasses.replace(anchor, system=dataclasses.replace(anchor.system, chunk_images=7)))
@@ -192,20 +205,14 @@ def test_folding_more_frames_than_one_chunk_at_once(two_lap_log):
     np.testing.assert_allclose(cov9, full_cov, rtol=1e-8, atol=1e-10 * np.abs(full_cov).max())
 
 
-def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(two_lap_log):
+def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(three_quarters):
     """What the solver process hands back with an answer: the frames after its snapshot, folded at it."""
     from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, refold_at
 
-    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
-    cut = lines[int(len(lines) * 0.75)]
-    anchor_est = _estimator(two_lap_log[:cut])
-    anchor_est.solve()
-    anchor = anchor_est.last_line_anchor
-    full = _estimator(two_lap_log)
-    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
-    frames = list(enumerate(dets, start=cut))
+    anchor, dets = three_quarters.anchor, three_quarters.dets
+    frames = list(enumerate(dets, start=three_quarters.cut))
     # The joint states stop a little after the 20th frame: the frames past it must wait.
-    stamps, positions = full.joints.stamps, full.joints.positions
+    stamps, positions = three_quarters.joints
     n = int(np.searchsorted(stamps, dets[20].stamp + anchor.state.dt)) + JOINTS_AFTER + 1
     joints = (stamps[:n], positions[:n])
     live, folded = refold_at(anchor, frames, joints)
@@ -221,22 +228,14 @@ def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(two_lap
     assert len(again) >= len(frames) - len(folded) - 2  # the last frames lack joint states after them
 
 
-def test_few_images_add_their_coefficient_blocks_as_slices(two_lap_log, monkeypatch):
+def test_few_images_add_their_coefficient_blocks_as_slices(three_quarters, monkeypatch):
     """The live fold's slice path of the joint-noise correction equals the batch's scatter."""
     import service.line_system as line_system
 
-    lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
-    cut = lines[int(len(lines) * 0.75)]
-    anchor_est = _estimator(two_lap_log[:cut])
-    anchor_est.solve()
-    full = _estimator(two_lap_log)
-    joints = (full.joints.stamps, full.joints.positions)
-    dets = [parse(t, json.dumps(p).encode()) for t, _, p in two_lap_log[cut:] if t == "camera/line"]
-
     def folded() -> IncrementalLine:
-        live = IncrementalLine(anchor_est.last_line_anchor)
+        live = IncrementalLine(three_quarters.anchor)
         for a in range(0, 24, 3):  # 3 images a fold
-            live.fold(dets[a:a + 3], joints)
+            live.fold(three_quarters.dets[a:a + 3], three_quarters.joints)
         return live
 
     sliced = folded()
