@@ -44,8 +44,11 @@ class LogProcess:
 
     def __init__(self, log_dir: Path, robot: str, rotate_bytes: int, rotate_seconds: float, flush_period: float,
                  lock_timeout: float = 10.0):
-        log_dir.mkdir(parents=True, exist_ok=True)
-        self._lock_fd = _lock(log_dir / f".{robot}.lock", lock_timeout)
+        try:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            self._lock_fd = _lock(log_dir / f".{robot}.lock", lock_timeout)
+        except OSError as err:
+            raise EyesyncError(f"cannot log to {log_dir}: {err.strerror or err}") from None
         self._child = ChildProcess("service.log_process", [self._lock_fd, log_dir, robot, rotate_bytes,
                                                            rotate_seconds, flush_period],
                                    pass_fds=(self._lock_fd,), name="log")

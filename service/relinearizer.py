@@ -60,8 +60,9 @@ def _child(conn: Connection, nice: int = 0) -> None:
     kind, config = conn.recv()
     estimator = Estimator(config)
     received = 0
-    # Line frames the next answer may have to fold in live, with their index in the stream.
-    recent: collections.deque[tuple[int, LineDetection]] = collections.deque()
+    # Line frames the next answer may have to fold in live, with their index in the stream (bounded: while
+    # solves fail, nothing prunes it).
+    recent: collections.deque[tuple[int, LineDetection]] = collections.deque(maxlen=20_000)
 
     def take(body) -> None:
         nonlocal received

@@ -47,7 +47,8 @@ def test_rotated_files_each_start_with_the_setup_and_hold_everything(tmp_path):
 
 def test_write_errors_are_counted_and_the_next_file_is_tried(tmp_path):
     log_dir = tmp_path / "logs"
-    logp = LogProcess(log_dir, "e", rotate_bytes=2_000, rotate_seconds=600.0, flush_period=0.05)
+    # A new file for every record: after the folder is gone, each one fails to open its file.
+    logp = LogProcess(log_dir, "e", rotate_bytes=1, rotate_seconds=600.0, flush_period=0.05)
     logp.write(_records(10))
     time.sleep(0.3)
     for f in log_dir.glob("e-*.mcap"):
@@ -63,7 +64,7 @@ def test_write_errors_are_counted_and_the_next_file_is_tried(tmp_path):
         lost += logp.poll()
         time.sleep(0.05)
     logp.close()
-    assert lost == logp.errors >= 50 - 10  # those past the first rotation at least; none silently
+    assert lost == logp.errors == 50  # each counted, none silently
     assert "log" in logp.last_error
 
 
@@ -101,3 +102,9 @@ def test_a_killed_service_leaves_a_whole_file(tmp_path):
     files = _read_dir(tmp_path, "k")
     assert [json.loads(r.data)["seq"] for f in files for r in f] == list(range(2000))
     assert os.path.getsize(sorted(tmp_path.glob("k-*.mcap"))[0]) > 0
+
+
+def test_an_unusable_log_folder_is_a_clear_error(tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(EyesyncError, match="cannot log to"):
+        LogProcess(tmp_path / "file", "z", rotate_bytes=10**6, rotate_seconds=600.0, flush_period=0.1)
