@@ -185,11 +185,11 @@ class EyesyncService:
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> "EyesyncService":
-        self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames),
-                                   nice=self.cfg.batch_nice)
         if self.cfg.log_dir is not None:  # first: it waits for a killed predecessor's log to be finished
             self._logp = LogProcess(self.cfg.log_dir, self.cfg.robot, self.cfg.rotate_bytes, self.cfg.rotate_seconds,
                                     self.cfg.flush_period)
+        self._relin = Relinearizer(dataclasses.replace(self.cfg.estimator, max_line_frames=self.cfg.batch_line_frames),
+                                   nice=self.cfg.batch_nice)
         self._replay_logs()
         if self.cfg.setup is not None and self.setup is None:
             self._ingest("setup", json.dumps(self.cfg.setup).encode(), time.time_ns())
