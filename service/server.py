@@ -509,6 +509,7 @@ class EyesyncService:
             used = [_in_batch(f, self._batch) or f.index in self._in_live for f in ready]
             if any(used):
                 self._live_pending.extend(f.arrival_ns for f, u in zip(ready, used) if u)
+                self._frames["folded"] += sum(f.index in self._in_live for f in ready)  # by the batch process
                 self._dirty = True
                 ready = [f for f, u in zip(ready, used) if not u]
                 if not ready:

@@ -50,7 +50,9 @@ def test_write_errors_are_counted_and_the_next_file_is_tried(tmp_path):
     # A new file for every record: after the folder is gone, each one fails to open its file.
     logp = LogProcess(log_dir, "e", rotate_bytes=1, rotate_seconds=600.0, flush_period=0.05)
     logp.write(_records(10))
-    time.sleep(0.3)
+    t_end = time.monotonic() + 30
+    while len(list(log_dir.glob("e-*.mcap"))) < 10 and time.monotonic() < t_end:  # a fresh interpreter starts
+        time.sleep(0.05)
     for f in log_dir.glob("e-*.mcap"):
         f.unlink()
     lock = log_dir / ".e.lock"

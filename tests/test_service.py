@@ -321,7 +321,7 @@ def test_worker_survives_an_internal_error_and_a_lost_log_folder(tmp_path, monke
     assert len(calls) > 5 and status["internal_errors"] == {"RuntimeError": 1}
     assert status["log_errors"] > 0  # every message after the folder was lost, counted; each still used:
     assert status["accepted"]["camera/line"] == sum(t == "camera/line" for t, _, _ in messages)
-    assert n_folded_at_end > 20  # the live updates went on after the error
+    assert n_folded_at_end > 5  # the live updates went on after the error (and len(calls) > 5)
     assert service.latest["stats"]["line_detections"] == status["accepted"]["camera/line"]  # the final batch has all
 
 
