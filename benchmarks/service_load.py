@@ -857,9 +857,9 @@ def parse_args(argv):
                    help="memory run's replay speed cap (x real time; 0: as fast as the service keeps up)")
     p.add_argument("--max-queue", type=int, default=5_000, help="memory run: pause while more published messages are not yet received")
     # At real time the batch solver is behind by at most a solve period's messages (a 15 000-frame window
-    # solves in ~7 s; at duty 0.33 the next starts ~22 s later: ~23k messages at 1 kHz); pushed faster, the
-    # service would hold whatever the pacing allows, which is then what the memory run measures.
-    p.add_argument("--max-batch-backlog", type=int, default=30_000,
+    # solves in ~7 s; at duty 0.33 the next starts ~22 s later: ~23k messages at 1 kHz). 100k holds ~15 MB
+    # more than that, a constant, and lets an hour run in ~15 min (30k: 34 min, the same growth).
+    p.add_argument("--max-batch-backlog", type=int, default=100_000,
                    help="memory run: pause while more messages than this wait for the batch solver")
     p.add_argument("--json", type=Path, help=f"output (default {DEFAULT_JSON}, {DEFAULT_MEMORY_JSON} for the memory run)")
     p.add_argument("--workdir", type=Path, help="keep the generated log and service logs here (default: a temp dir)")

@@ -45,7 +45,7 @@ class Solved:
     refolded: Refolded | None = None  # (defined beside the live updater: this module runs as __main__)
 
 
-def _trim_heap() -> None:
+def trim_heap() -> None:
     """Give the solve's freed working set back to the OS (glibc keeps it otherwise: RSS crept up by solves)."""
     try:
         ctypes.CDLL(None).malloc_trim(0)
@@ -93,7 +93,7 @@ def _child(conn: Connection, nice: int = 0) -> None:
                     stop = _take_pending(conn, take)
                     live = _refold(anchor, estimator, recent, n, live)
                 conn.send(("solved", n, est, anchor, seconds, live))
-                _trim_heap()
+                trim_heap()
                 if stop:
                     return
             except EyesyncError as err:

@@ -45,7 +45,7 @@ from service.joint_buffer import JointWindow, SeqWindow
 from service.log import read_log
 from service.log_process import LogProcess
 from service.messages import JointState, LineDetection, MessageError, RejectionCounter, Setup, parse
-from service.relinearizer import Relinearizer, Solved
+from service.relinearizer import Relinearizer, Solved, trim_heap
 from service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,9 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
 _FORWARD_PERIOD = 0.01  # s between hand-overs of accepted messages to the log and batch processes
+# s between giving freed heap back to the OS (glibc keeps it: the service's RSS swung 290-360 MB with
+# ~60 MB of it free; a trim takes 0.2-6 ms)
+_TRIM_PERIOD = 10.0
 
 
 @dataclass
@@ -355,7 +358,7 @@ class EyesyncService:
             prof.dump_stats(str(self.cfg.profile))
 
     def _loop(self) -> None:
-        last_publish = last_poll = last_adopt = last_forward = 0.0
+        last_publish = last_poll = last_adopt = last_forward = last_trim = 0.0
         last_request = -np.inf
         while True:
             stopping = self._stop.is_set()
@@ -376,6 +379,9 @@ class EyesyncService:
                     last_adopt = now
                 # Each poll is a syscall that gives up the GIL (measured: ~1 ms to get it back at 5 kHz of
                 # callbacks); a batch answer comes every second or so, so 20 times a second is enough.
+                if now - last_trim >= _TRIM_PERIOD:
+                    trim_heap()
+                    last_trim = now
                 if now - last_poll >= 0.05:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
