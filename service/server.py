@@ -40,7 +40,7 @@ import zenoh
 
 from factors.errors import EyesyncError
 from service.estimator import EstimatorConfig
-from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalLine
+from service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalLine, joint_step
 from service.joint_buffer import JointWindow, SeqWindow
 from service.log import read_log
 from service.log_process import LogProcess
@@ -141,8 +141,7 @@ class EyesyncService:
         # SimpleQueue (C): queue.Queue's locks and conditions cost ~10 us a message at 5 kHz. Bounded by hand.
         self._queue: queue.SimpleQueue = queue.SimpleQueue()  # Setup and camera messages
         self._joint_samples = None  # the joint states' zenoh.Handler (FifoChannel), set by start()
-        self._behind = False  # the last ingest pass ran out of time with messages waiting
-        self._more_waiting = False  # it left messages waiting (out of time, or to fold a frame first)
+        self._behind = False  # the last ingest pass left messages waiting (out of time, or to fold a frame first)
         self._stop = threading.Event()
         self._lock = threading.Lock()  # guards _latest* and the counters read by the status queryable
         self._latest: dict | None = None
@@ -159,7 +158,6 @@ class EyesyncService:
         self._adopt_s = _Recent(1000)  # taking a batch answer (refold)
         self._frames = {"folded": 0, "waiting_for_batch": 0, "not_placed": 0}
         self._internal_errors: dict[str, int] = {}
-        self._log_errors = 0  # accepted messages that could not be written to the log
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
         self._live: IncrementalLine | None = None
@@ -235,7 +233,6 @@ class EyesyncService:
             self._worker.join()
         if self._logp is not None:
             self._logp.close()
-            self._count_log_errors(0)
         if self._relin is not None:
             self._relin.close()
         try:
@@ -328,14 +325,15 @@ class EyesyncService:
             self._logp.write(self._log_out)
             self._log_out = []
 
-    def _count_log_errors(self, lost: int) -> None:
+    def _report_log_errors(self) -> None:
         """Messages the log process could not write (disk full, folder gone): still used, reported."""
-        lost += self._logp.poll() if self._logp is not None else 0
-        if lost:
-            if not self._log_errors:
+        if self._logp is None:
+            return
+        first = self._logp.errors == 0
+        if self._logp.poll():
+            if first:
                 log.error("cannot write the log (%s); retrying with a new file, further errors only counted",
                           self._logp.last_error)
-            self._log_errors += lost
             with self._lock:
                 self._last_error = self._logp.last_error
 
@@ -374,7 +372,7 @@ class EyesyncService:
                 if self._dirty and now - last_publish >= self.cfg.min_period:
                     self._publish()
                     last_publish = now
-                if not self._more_waiting or now - last_adopt >= 0.02:  # spare time, or every 20 ms under load
+                if not self._behind or now - last_adopt >= 0.02:  # spare time, or every 20 ms under load
                     self._continue_adoption(_ADOPT_BUDGET_S)
                     last_adopt = now
                 # Each poll is a syscall that gives up the GIL (measured: ~1 ms to get it back at 5 kHz of
@@ -386,7 +384,7 @@ class EyesyncService:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
                         self._take_batch(got)
-                    self._count_log_errors(0)
+                    self._report_log_errors()
                 period = max(self.cfg.relinearize_period, self._batch_s.last / self.cfg.relinearize_duty
                              if len(self._batch_s) else 0.0)
                 if (self._batch_new_data and not self._relin.busy and self.setup is not None
@@ -396,7 +394,7 @@ class EyesyncService:
                     self._batch_new_data, last_request = False, now
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
                 self._internal_error(err)
-            if stopping and self._queue.empty() and self._take_joint_states(time.monotonic() + 1.0) == 0:
+            if stopping and self._queue.empty() and self._take_joint_states(time.monotonic() + 1.0)[0] == 0:
                 break
         self._finish()
 
@@ -407,7 +405,7 @@ class EyesyncService:
         the worker sleeps on the camera queue for up to 1 ms (joint states do not wake it).
         """
         deadline = time.monotonic() + budget_s
-        n, self._more_waiting = 0, False
+        n = 0
         try:
             while time.monotonic() < deadline:
                 self._ingest(*self._queue.get_nowait())
@@ -416,35 +414,34 @@ class EyesyncService:
             pass
         # Keeping up: stop at the joint state a waiting frame needs, to fold it first. Behind, frames are
         # folded together anyway, and stopping would only cut the ingest into more passes.
-        n += self._take_joint_states(deadline, np.inf if self._behind else self._ready_at())
-        # Behind: the budget ran out with messages still waiting (the next pass then folds frames together).
-        self._more_waiting |= time.monotonic() >= deadline
-        self._behind = self._more_waiting
+        taken, stopped = self._take_joint_states(deadline, np.inf if self._behind else self._ready_at())
+        n += taken
+        # Behind: messages were left waiting (the next passes fold frames together, adopt batch answers later).
+        self._behind = stopped or time.monotonic() >= deadline
         if n == 0:
             try:
                 self._ingest(*self._queue.get(timeout=0.001))
             except queue.Empty:
                 pass
 
-    def _take_joint_states(self, deadline: float, until_stamp: float = np.inf) -> int:
-        """Ingest the joint states waiting in Zenoh's channel; how many.
+    def _take_joint_states(self, deadline: float, until_stamp: float = np.inf) -> tuple[int, bool]:
+        """Ingest the joint states waiting in Zenoh's channel; how many, and whether it stopped before the end.
 
         Until it is empty, ``deadline`` (monotonic s) or a joint state stamped ``until_stamp`` or later
         (the one a waiting line frame needs: it is folded first, the rest of the backlog after).
         """
         if self._joint_samples is None:
-            return 0
+            return 0, False
         n, recv = 0, self._joint_samples.try_recv
         try:
             while (sample := recv()) is not None:
                 self._ingest("joint_states", sample.payload.to_bytes(), time.time_ns())
                 n += 1
                 if self._joints.last_stamp >= until_stamp or (not n % 64 and time.monotonic() >= deadline):
-                    self._more_waiting = True
-                    break
+                    return n, True
         except zenoh.ZError:  # "channel is empty and closed": the subscriber was undeclared (stop())
             self._joint_samples = None
-        return n
+        return n, False
 
     def _internal_error(self, err: Exception) -> None:
         """A bug in a pass of the worker: reported, the live estimate restarts from the last batch solve.
@@ -550,9 +547,7 @@ class EyesyncService:
         n = len(self._joints)
         if n > 10 and abs(n - self._joint_step[0]) >= 100:  # the sampling step, again every 100 states
             last = self._joints.last_stamp
-            t, _ = self._joints.around(last, last, margin=10)
-            if len(t) > 2:
-                self._joint_step = (n, float(np.median(np.diff(t))))
+            self._joint_step = (n, joint_step(self._joints.around(last, last, margin=10)[0]))
         return dt + JOINTS_AFTER * self._joint_step[1]
 
     def _ready_at(self) -> float:
@@ -683,7 +678,7 @@ class EyesyncService:
                 "arrival_to_estimate_s": _percentiles(self._arrival_to_estimate_s.values()),
                 "last_error": self._last_error,
                 "internal_errors": dict(self._internal_errors),
-                "log_errors": self._log_errors,
+                "log_errors": self._logp.errors if self._logp is not None else 0,
                 "not_yet_determined": (latest or {}).get("stats", {}).get("undetermined", {}),
                 "log": str(self.log_path) if self.log_path else None,
                 "batch_solver_pid": self._relin.pid if self._relin else None,
