@@ -6,7 +6,7 @@ forth (``LineScenario.laps``); a 10-minute log holds about 150k joint states and
 reading + validating it and solving it (what ``eyesync solve`` spends besides
 interpreter start), and prints the estimates' errors.
 
-    python benchmarks/long_log.py [--minutes 1 3 10] [--json OUT]
+    python benchmarks/long_log.py [--minutes 1 3 10] [--kinematics auto] [--seeds 7] [--json OUT]
 """
 
 from __future__ import annotations
@@ -60,22 +60,26 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, nargs="+", default=[1, 3, 10])
     p.add_argument("--kinematics", default="auto", choices=["auto", "dh", "offsets", "fixed"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[7], help="one log per seed and length")
     p.add_argument("--json", default="benchmarks/results/long_log.json")
     args = p.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for m in args.minutes:
-            rows.append(measure(m, Path(tmp), kinematics=args.kinematics))
+        for m, seed in ((m, s) for m in args.minutes for s in args.seeds):
+            rows.append(dict(measure(m, Path(tmp), seed=seed, kinematics=args.kinematics), seed=seed))
             r = rows[-1]
-            print(f"{m:g} min: {r['joint_states']} joint states, {r['line_detections']} line detections, "
+            print(f"{m:g} min, seed {seed}: {r['joint_states']} joint states, {r['line_detections']} line detections, "
                   f"read {r['read_validate_s']:.1f} s + solve {r['solve_s']:.1f} s = {r['total_s']:.1f} s "
                   f"(CPU {r['read_cpu_s']:.1f} + {r['solve_cpu_s']:.1f} = {r['total_cpu_s']:.1f} s)", flush=True)
-    print("\n| minutes | joint states | line detections | read + validate (s) | solve (s) | total (s) | dt err (ms) | distance err (mm) | da err (mrad) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"\nkinematics {args.kinematics}; errors with the reported sigma in brackets")
+    print("| minutes | seed | joint states | line detections | read + validate (s) | solve (s) | total (s) | dt err (ms) "
+          "| distance err (mm) | da err (mrad) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['minutes']:g} | {r['joint_states']} | {r['line_detections']} | {r['read_validate_s']:.1f} | "
-              f"{r['solve_s']:.1f} | {r['total_s']:.1f} | {r['dt_err_ms']:+.4f} | {r['dist_err_mm']:+.3f} | "
-              f"{r['da_err_mrad']:+.3f} |")
+        print(f"| {r['minutes']:g} | {r['seed']} | {r['joint_states']} | {r['line_detections']} | "
+              f"{r['read_validate_s']:.1f} | {r['solve_s']:.1f} | {r['total_s']:.1f} | "
+              f"{r['dt_err_ms']:+.4f} ({r['dt_sigma_ms']:.4f}) | {r['dist_err_mm']:+.3f} ({r['dist_sigma_mm']:.3f}) | "
+              f"{r['da_err_mrad']:+.3f} ({r['da_sigma_mrad']:.3f}) |")
     out = {"meta": {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
                     "load": os.getloadavg()}, "rows": rows}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -7,28 +7,23 @@ the phases asked for (``--pixel-phases``, ``--joint-phases``). A bias that the f
 grows with ``--laps`` while the distance's sigma stays (the test motion alone decides the scale);
 larger noise makes it visible on short logs (it grows with the noise variance).
 
-``--residual image`` runs the same solve with the line residual divided by its own sensitivity to
-the measured pixel at the current state (``rho = H0 / ((1 + dz) H)``, ``H`` the camera centre's
-height above the nominal plane, ``H0`` its height when the fixed px-per-metre weights were set),
-the Jacobian with the derivative of ``rho``: the change proposed for
-``factors/line_factor.py: line_residuals`` (docs/session-notes.md), installed here around
-``service.line_system``'s call for the measurement only.
+The line residual carries its pixel scale to the current state (``rho = H0 / ((1 + dz) H)``,
+``factors/line_factor.py``): that removed the drift this script found (session 7).
 
     python benchmarks/long_log_drift.py --laps 2 8 32 --pixel-sigma 3 --joint-noise 0 \
-        --pixel-phases line_following [--residual image] [--seeds 0 1 2]
+        --pixel-phases line_following [--seeds 0 1 2]
 
-Measured (session 6, seeds 0-2, kinematics fixed, git 20788de; distance error mean +- its standard
-error, mm; the reported sigma in brackets):
+Measured (seeds 0-2, kinematics fixed; distance error mean +- its standard error, mm; the reported
+sigma in brackets):
 
-- 3 px on the following frames only, no joint noise: metres (today's residual) 32 laps -0.668 +-
-  0.010 (0.20), 8 laps -0.169 +- 0.006; image +0.015 +- 0.005 and +0.011 +- 0.006. With 4 line rows
-  instead of 30 the metres drift is the same (-0.17 at 8 laps) and a residual divided by (1 + dz)
-  alone drifts the other way, +2.9 at 8 laps and 30 rows, +0.39 with 4 rows.
-- joint noise 2e-4 rad on the following frames only (0.3 px everywhere): metres 32 laps -0.617 +-
-  0.011 (0.14), 8 laps -0.376 +- 0.042; image -0.080 +- 0.015 and -0.058 +- 0.042.
-- the defaults (0.3 px, 2e-5 rad), 96 laps (3 minutes), seed 0: metres -0.048 (0.026), image +0.013.
+- 3 px on the following frames only, no joint noise: 2 / 8 / 32 laps +0.023 +- 0.016, +0.011 +-
+  0.006, +0.015 +- 0.005 (0.20) (session 7). Before the fix (session 6, git 20788de): 32 laps
+  -0.668 +- 0.010, 8 laps -0.169 +- 0.006; a residual divided by (1 + dz) alone drifted the other
+  way, +2.9 at 8 laps.
+- joint noise 2e-4 rad on the following frames only (0.3 px everywhere): 8 / 32 laps -0.058 +- 0.042,
+  -0.080 +- 0.015 (0.14) (session 7); before -0.376 +- 0.042 and -0.617 +- 0.011.
 
-Cause: the residual is the reconstructed point's distance from the curve in metres times a fixed
+Cause (before the fix): the residual was the reconstructed point's distance from the curve in metres times a fixed
 px-per-metre weight; its Jacobian along every direction that scales the reconstruction (dz, the
 camera's height through X and the robot) holds the measured pixel, so the noise of the measurement
 is in the regressor (errors in variables) and least squares shrinks that scale a little per point.
@@ -42,8 +37,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads only slow them down
 
 import argparse
-import dataclasses
-import inspect
 import json
 import time
 from pathlib import Path
@@ -80,45 +73,6 @@ def composed_messages(noisy, clean, joint_phases: set[str], pixel_phases: set[st
     return out
 
 
-def install_image_residual() -> None:
-    """Wrap ``service.line_system``'s line residual: ``e * rho`` (module docstring), Jacobian included."""
-    import eyesync.service.line_system as line_system
-    from eyesync.factors.exposure import exposure_flange_poses
-
-    metres = line_system.line_residuals
-    signature = inspect.signature(metres)
-    first_height: dict = {}  # per chunk of images: H when the fixed weights were set (the first evaluation)
-
-    def image_residuals(*args, **kwargs):
-        ev = metres(*args, **kwargs)
-        a = signature.bind(*args, **kwargs).arguments
-        images, joints, robot, plane, X, dt, dz = (a[k] for k in ("images", "joints", "robot", "plane", "X", "dt",
-                                                                 "dz"))
-        T_bf, V, _, _, _ = a.get("flange") or exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt,
-                                                                    a.get("params", ()), a.get("c"))
-        R_bf = T_bf[:, :3, :3]
-        H = (np.einsum("mij,j->mi", R_bf, X[:3, 3]) + T_bf[:, :3, 3]) @ plane.normal - plane.offset  # (M,) m
-        H0 = first_height.setdefault((float(images.stamps[0]), len(images.stamps)), H.copy())
-        img = images.image
-        rho = (H0 / ((1.0 + dz) * H))[img]
-        e = ev.e * rho
-        if ev.J_cal is None:
-            return dataclasses.replace(ev, e=e)
-        # d rho = -rho (dH / H + d dz / (1 + dz)); H moves with X's translation (right perturbation: R_bf R_X v)
-        # and with dt (the camera centre's velocity R_bf (v + w x t_X)).
-        J = ev.J_cal * rho[:, None]
-        n_X = np.einsum("mji,j->mi", R_bf @ X[:3, :3], plane.normal)
-        J[:, 3:6] -= (e / H[img])[:, None] * n_X[img]
-        w, v = V[:, :3], V[:, 3:]
-        climb = np.einsum("mij,mj->mi", R_bf, v + np.cross(w, X[:3, 3])) @ plane.normal
-        J[:, 6] -= e / H[img] * climb[img]
-        J[:, 7] -= e / (1.0 + dz)
-        return dataclasses.replace(ev, e=e, J_cal=J, J_coef=ev.J_coef * rho[:, None],
-                                   de_pose=ev.de_pose * rho[:, None])
-
-    line_system.line_residuals = image_residuals
-
-
 def measure(seed: int, laps: int, *, pixel_sigma: float, joint_noise: float, pixel_phases: set[str],
             joint_phases: set[str], kinematics: str, scenario: dict) -> dict:
     """One solve: the distance's error and sigma (mm), dt (ms) and da (mrad) errors."""
@@ -147,13 +101,10 @@ def main(argv=None) -> dict:
     p.add_argument("--pixel-phases", nargs="+", default=["test_motion", "line_following"],
                    choices=["test_motion", "line_following"])
     p.add_argument("--joint-phases", nargs="+", default=list(PHASES), choices=list(PHASES))
-    p.add_argument("--residual", default="metres", choices=["metres", "image"])
     p.add_argument("--kinematics", default="fixed", choices=["auto", "fixed", "offsets", "dh"])
     p.add_argument("--line-rows", type=int, default=30)
     p.add_argument("--json", default="benchmarks/results/long_log_drift.json")
     args = p.parse_args(argv)
-    if args.residual == "image":
-        install_image_residual()
     rows = []
     for laps in args.laps:
         per_seed = []
@@ -168,7 +119,7 @@ def main(argv=None) -> dict:
         rows.append({"laps": laps, "dist_err_mm": float(d.mean()),
                      "dist_err_se_mm": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None,
                      "dist_sigma_mm": float(sigma.mean()), "per_seed": per_seed})
-    print(f"\nresidual {args.residual}, pixel {args.pixel_sigma:g} px in {' + '.join(args.pixel_phases)}, joints "
+    print(f"\npixel {args.pixel_sigma:g} px in {' + '.join(args.pixel_phases)}, joints "
           f"{args.joint_noise:g} rad in {' + '.join(args.joint_phases)}, {len(args.seeds)} seeds")
     print("| laps | distance error, mean (mm) | its standard error (mm) | reported sigma (mm) |")
     print("|---|---|---|---|")

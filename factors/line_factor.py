@@ -6,10 +6,21 @@ Per point j of image i (contract, "What the estimated numbers mean"):
     d_b = R_bc ray_j                      (undistorted ray, camera -> base)
     lam = (offset - n . c) / (n . d_b)    (meets the nominal plane at p_nom = c + lam d_b)
     p   = c + (1 + dz) lam d_b            (the physical point)
-    e_j = k_j [ (p2 - r(s)) . n(s) - w(s) ],  p2 = in-plane coordinates of p, s its foot point
+    H   = n . c - offset                  (the camera centre's height over the nominal plane)
+    rho = H0 / ((1 + dz) H)               (H0: that height when k_j was set)
+    e_j = rho k_j [ (p2 - r(s)) . n(s) - w(s) ],  p2 = in-plane coordinates of p, s its foot point
 
 ``k_j`` (px/m) turns metres across the curve into pixels along the image row,
-the direction the detector measures, so residuals are in pixels. Unknowns: X,
+the direction the detector measures, so residuals are in pixels. It is fixed
+when the images are built; ``rho`` carries it to the current state (a point
+at (1 + dz) H instead of H0 spans proportionally fewer pixels per metre). Why
+``rho`` must be there: a distance in metres holds the measured pixel in its
+Jacobian along every direction that scales the reconstruction (dz, the
+camera's height), so with fixed weights the noise sits in the regressor
+(errors in variables) and least squares shrinks that scale a little with every
+point: a 10-minute log drifted the distance by -0.67 mm at 3 px (32 laps,
+``benchmarks/long_log_drift.py``); with ``rho`` +0.015 mm, within its
+standard error of 0. Unknowns: X,
 dt, dz, da, the DH corrections ``c``, optionally the intrinsics ``theta`` and
 the curve's spline coefficients. The rays are undistorted once, at ``theta0``;
 with ``drays_dtheta`` they follow ``theta`` to first order (the intrinsics move
@@ -41,13 +52,15 @@ class LineImages:
     rays : (P, 3) undistorted camera rays ``[x, y, 1]`` of every point
     image : (P,) index of each point's image, sorted ascending
     stamps : (M,) camera stamps of the images (s)
-    k_px : (P,) px per metre across the curve (fixed weights)
+    k_px : (P,) px per metre across the curve when the images were built
+    height0 : (P,) the camera centre's height over the nominal plane then (m, signed: ``n . c - offset``)
     """
 
     rays: np.ndarray
     image: np.ndarray
     stamps: np.ndarray
     k_px: np.ndarray
+    height0: np.ndarray
     drays_dtheta: np.ndarray | None = None  # (P, 2, n_theta) d [x, y] / d theta at theta0
     theta0: np.ndarray | None = None  # (n_theta,) the intrinsics the rays were undistorted with
 
@@ -58,24 +71,23 @@ class LineImages:
     def chunk(self, start: int, stop: int) -> "LineImages":
         """Images ``start .. stop - 1`` (their points are contiguous), renumbered from 0."""
         a, b = np.searchsorted(self.image, [start, stop])
-        return LineImages(self.rays[a:b], self.image[a:b] - start, self.stamps[start:stop], self.k_px[a:b],
-                          None if self.drays_dtheta is None else self.drays_dtheta[a:b], self.theta0)
+        return self._take(slice(a, b), self.image[a:b] - start, self.stamps[start:stop])
 
     def subset(self, images: np.ndarray) -> "LineImages":
         """The images at indices ``images`` (sorted), renumbered 0..len-1."""
         images = np.asarray(images)
-        keep = np.isin(self.image, images)
-        remap = np.full(self.n_images, -1)
-        remap[images] = np.arange(len(images))
-        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep],
-                          None if self.drays_dtheta is None else self.drays_dtheta[keep], self.theta0)
+        return self.points(np.isin(self.image, images), images)
 
     def points(self, keep: np.ndarray, images: np.ndarray) -> "LineImages":
         """The points ``keep`` (P,) bool of the images ``images`` (sorted, holding every kept point)."""
         remap = np.full(self.n_images, -1)
         remap[images] = np.arange(len(images))
-        return LineImages(self.rays[keep], remap[self.image[keep]], self.stamps[images], self.k_px[keep],
-                          None if self.drays_dtheta is None else self.drays_dtheta[keep], self.theta0)
+        return self._take(keep, remap[self.image[keep]], self.stamps[images])
+
+    def _take(self, sel, image: np.ndarray, stamps: np.ndarray) -> "LineImages":
+        """The points ``sel`` (a slice or a (P,) mask) with their new image indices and the images' stamps."""
+        return LineImages(self.rays[sel], image, stamps, self.k_px[sel], self.height0[sel],
+                          None if self.drays_dtheta is None else self.drays_dtheta[sel], self.theta0)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -183,7 +195,8 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     R = T_cam[img, :3, :3]
     n_cam = (np.swapaxes(T_cam[:, :3, :3], 1, 2) @ n)[img]  # plane normal in the camera frame
     n_ray = np.einsum("pi,pi->p", n_cam, rays)
-    lam = ((plane.offset - T_cam[:, :3, 3] @ n)[img]) / n_ray  # the ray meets the plane at c + lam R ray
+    H = (T_cam[:, :3, 3] @ n - plane.offset)[img]  # (P,) camera height over the plane, m (signed)
+    lam = -H / n_ray  # the ray meets the plane at c + lam R ray
     cc = T_cam[img, :3, 3]
     d = (R @ rays[:, :, None])[:, :, 0]
     scale = 1.0 + dz
@@ -192,11 +205,12 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     s, r, t, nrm = curve.foot(p2, s_guess)
     idx, B, dB = curve.basis(s)
     w = np.sum(B * coefs[idx], axis=1)
-    e = images.k_px * (np.einsum("ij,ij->i", p2 - r, nrm) - w)
+    rho = images.height0 / (scale * H)
+    k = rho * images.k_px  # px per metre at this state
+    e = k * (np.einsum("ij,ij->i", p2 - r, nrm) - w)
     rw = sqrt_weights(np.abs(e) / pixel_sigma, robust, robust_k) ** 2
     if not jacobians:
         return LineEvaluation(e, robust_w=rw, s=s)
-    k = images.k_px
     dw = np.sum(dB * coefs[idx], axis=1)
     g3 = (nrm - dw[:, None] * t) @ plane.E.T  # d e_m / d p (base): the foot point slides along the reference
     g_cam = (np.swapaxes(R, 1, 2) @ g3[:, :, None])[:, :, 0]
@@ -208,6 +222,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     de_cam[:, :3] = scale * (g_d[:, None] * dlam_dw + lam[:, None] * cross_rows(rays, g_cam))
     de_cam[:, 3:] = g_cam + scale * g_d[:, None] * dlam_dv
     de_cam *= k[:, None]
+    de_cam[:, 3:] -= (e / H)[:, None] * n_cam  # rho moves with the height: d H / d v = n_cam
     # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
     de_bf = de_cam @ adjoint(_se3_inverse(XR))
     m = J_c.shape[2]
@@ -215,7 +230,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     J_cal = np.empty((len(e), 9 + m + n_th))
     J_cal[:, :6] = de_cam @ adjoint(rot_z(-da))
     J_cal[:, 6] = np.einsum("pi,pi->p", de_bf, V[img])
-    J_cal[:, 7] = k * lam * g_d
+    J_cal[:, 7] = k * lam * g_d - e / scale
     J_cal[:, 8] = de_cam[:, 2]
     if m:
         J_cal[:, 9:9 + m] = np.einsum("pi,pij->pj", de_bf, J_c[img])
@@ -247,7 +262,7 @@ def _line_residuals_compiled(images: LineImages, rays: np.ndarray, T_cam: np.nda
     n_th = images.drays_dtheta.shape[2] if with_theta else 0
     drays = np.ascontiguousarray(images.drays_dtheta, dtype=float) if with_theta else np.zeros((0, 2, 0))
     e, rw, s, J_cal, idx, J_coef, de_bf = kernel.line_eval(
-        T_cam, img, rays, np.ascontiguousarray(images.k_px, dtype=float), _c(plane.normal), float(plane.offset),
+        T_cam, img, rays, _c(images.k_px), _c(images.height0), _c(plane.normal), float(plane.offset),
         _c(plane.E), scale, _c(curve.xy), _c(curve.s), _c(curve.seg_tangent), float(curve.knot_spacing),
         int(curve.n_coefficients),
         _BSPLINE, _BSPLINE_D, np.ascontiguousarray(coefs, dtype=float), np.ascontiguousarray(s_guess, dtype=float),

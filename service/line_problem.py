@@ -142,6 +142,7 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     curve = ReferenceCurve.from_polyline(extended_past_points(order_points_along_curve(p2), p2,
                                                               config.knot_spacing / 4), config.knot_spacing)
     images = LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, plane, curve, pts),
+                        pts.cc @ plane.normal - plane.offset,
                         *(_ray_jacobian(theta, spec.camera.skew, pts.rays) if refine_intrinsics else (None, None)))
     system = LineSystem(images=images, joints=joints, robot=spec.robot, params=params, plane=plane, curve=curve,
                         pixel_sigma=spec.pixel_sigma, joint_sigma=spec.joint_sigma, robust=robust, robust_k=robust_k)
@@ -230,7 +231,8 @@ def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndar
 
 def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: LinePoints,
                       foot: tuple | None = None) -> np.ndarray:
-    """(P,) px per metre across the curve at each point: the fixed scale of its residual.
+    """(P,) px per metre across the curve at each point, at the state the points were reconstructed at
+    (``LineImages.height0`` carries it to other states).
 
     ``foot``: ``curve.foot`` of the points, when the caller has it already.
     """
@@ -263,4 +265,4 @@ def line_images_from(pts: LinePoints, plane: PlaneFrame, curve: ReferenceCurve, 
     foot = foot or curve.foot(plane.to_2d(pts.p))
     extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
     k_px = _pixels_per_metre(theta, plane, curve, pts, foot)
-    return LineImages(pts.rays, pts.image, pts.stamps, k_px, *extra), foot
+    return LineImages(pts.rays, pts.image, pts.stamps, k_px, pts.cc @ plane.normal - plane.offset, *extra), foot

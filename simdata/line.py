@@ -592,6 +592,9 @@ class LineScenario:
         Camera frame rate (Hz); frames at a random phase to the joint samples.
     pixel_sigma : float
         1-sigma noise on the ``u`` of every line point (px); ``v`` is the row, exact.
+    test_pixel_sigma : float or None
+        That noise in the test motion's frames alone (None: ``pixel_sigma``). 0 with a large
+        ``pixel_sigma`` isolates what the following frames do to the scale (the long-log drift).
     board_pixel_sigma : float
         1-sigma noise per board corner coordinate (px).
     joint_noise : float
@@ -632,6 +635,7 @@ class LineScenario:
     rate_hz: float = 250.0
     fps: float = 50.0
     pixel_sigma: float = 0.3
+    test_pixel_sigma: float | None = None
     board_pixel_sigma: float = 0.3
     joint_noise: float = 2e-5
     n_board_views: int = 8
@@ -662,6 +666,8 @@ class LineScenario:
         for name in ("pixel_sigma", "board_pixel_sigma", "joint_noise", "distance_error", "test_amplitude"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.test_pixel_sigma is not None and not self.test_pixel_sigma >= 0.0:
+            raise ValueError(f"test_pixel_sigma must be >= 0 or None, got {self.test_pixel_sigma!r}")
         for name in ("height", "speed", "line_length", "rate_hz", "fps"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -868,7 +874,7 @@ def simulate_line(scenario: LineScenario) -> BoardSimulation:
     # Line images: the TRUE pose at the exact exposure time, rendered through X Rz(da).
     rows_v = line_rows(camera, int(scenario.line_rows))
     T_flange_line_camera = X @ rot_z(scenario.rotation_error)
-    line_exposures, line_points = [], []
+    line_exposures, line_points, line_sigma = [], [], []
     for name in ("test_motion", "line_following"):
         if name not in tracked:
             continue
@@ -881,12 +887,14 @@ def simulate_line(scenario: LineScenario) -> BoardSimulation:
             if len(uv) >= 2:
                 line_exposures.append(float(t_exp))
                 line_points.append(uv)
+                line_sigma.append(scenario.pixel_sigma if name == "line_following" or scenario.test_pixel_sigma is None
+                                  else scenario.test_pixel_sigma)
 
     # Noise on u only; gross outliers shifted 20-80 px, the sign flipped where it would leave the image.
     outliers = []
     for seq, uv in enumerate(line_points):
-        if scenario.pixel_sigma > 0.0:
-            uv[:, 0] += rng_pixel.normal(0.0, scenario.pixel_sigma, size=len(uv))
+        if scenario.pixel_sigma > 0.0:  # a zero sigma still draws: the other frames' noise stays the same
+            uv[:, 0] += rng_pixel.normal(0.0, line_sigma[seq], size=len(uv))
         if scenario.outlier_fraction > 0.0:
             hit = np.flatnonzero(rng_outlier.random(len(uv)) < scenario.outlier_fraction)
             shift = rng_outlier.uniform(20.0, 80.0, size=hit.size) * rng_outlier.choice([-1.0, 1.0], size=hit.size)
@@ -925,7 +933,9 @@ def simulate_line(scenario: LineScenario) -> BoardSimulation:
         "line_plane_physical": {"normal": list(LINE_PLANE_NORMAL), "offset": float(z_physical)},
         "phases": phases,
         "noise": {"pixel_sigma": float(scenario.pixel_sigma), "board_pixel_sigma": float(scenario.board_pixel_sigma),
-                  "joint_sigma": float(scenario.joint_noise)},
+                  "joint_sigma": float(scenario.joint_noise),
+                  "test_pixel_sigma": float(scenario.pixel_sigma if scenario.test_pixel_sigma is None
+                                            else scenario.test_pixel_sigma)},
         "speed": float(scenario.speed),
         "fps": float(scenario.fps),
         "yaw_follow": True,

@@ -80,7 +80,7 @@ def _scene(rng, n_img=12, per=15, theta=False):
         n_th = 8
         extra = (rng.normal(0, 1e-4, (n_img * per, 2, n_th)), rng.normal(0, 1, n_th))
     images = LineImages(rays, np.repeat(np.arange(n_img), per), cam_stamps, rng.uniform(5e3, 1.2e4, n_img * per),
-                        *extra)
+                        rng.uniform(-0.33, -0.27, n_img * per), *extra)
     coefs = 1e-3 * rng.normal(size=curve.n_coefficients)
     state = LineState(X, 0.004 * rng.uniform(-1, 1), 0.04 * rng.uniform(-1, 1), 0.005 * rng.uniform(-1, 1),
                       rng.normal(0, 1e-3, len(PARAMS)), coefs,

@@ -33,7 +33,7 @@ def scene():
     curve = ReferenceCurve.from_polyline(poly)
     # Stamps off the joint samples: the smoothing window shifts (a jump) when an exposure crosses one.
     images = LineImages(rays, np.repeat(np.arange(n_img), per), np.array([0.0513, 0.0807, 0.1109, 0.1391]),
-                        rng.uniform(5e3, 1.2e4, n_img * per))
+                        rng.uniform(5e3, 1.2e4, n_img * per), rng.uniform(-0.33, -0.27, n_img * per))
     coefs = 1e-3 * np.sin(np.arange(curve.n_coefficients))
     state = LineState(X, 0.012, 0.04, 0.005, np.linspace(-1e-3, 1e-3, len(PARAMS)), coefs)
     return images, (stamps, positions), plane, curve, state
@@ -144,7 +144,7 @@ def test_intrinsics_columns_match_numerical_derivative(scene):
         t[j] += eps
         num = (undistort(t, 0.0, uv) - xy) / eps
         np.testing.assert_allclose(D[:, :, j], num, rtol=1e-3, atol=1e-9 / eps * 1e-3)
-    imgs = LineImages(images.rays, images.image, images.stamps, images.k_px, D, theta0)
+    imgs = LineImages(images.rays, images.image, images.stamps, images.k_px, images.height0, D, theta0)
 
     def ev(theta, jac=False):
         return _eval((imgs, joints, plane, curve, st), st, jacobians=jac, theta=theta)

@@ -66,7 +66,7 @@ def _foot(px, py, xy, s_vert, seg_t, s0):
 
 
 @njit(cache=True)
-def line_eval(T_cam, image, rays, k_px, normal, offset, E, scale, xy, s_vert, seg_t, knot_spacing, n_coef, bs, bsd,
+def line_eval(T_cam, image, rays, k_px, height0, normal, offset, E, scale, xy, s_vert, seg_t, knot_spacing, n_coef, bs, bsd,
               coefs, s_guess, pixel_sigma, robust, robust_k, jacobians, ad_inv_xr, ad_rz, V, J_c, drays, n_theta):
     """Residuals (P,) px, robust weights (P,), foot arc lengths (P,) and, with ``jacobians``:
     ``J_cal`` (P, 9 + m + n_theta), ``coef_idx`` (P, 4), ``J_coef`` (P, 4), ``de_bf`` (P, 6).
@@ -101,7 +101,8 @@ def line_eval(T_cam, image, rays, k_px, normal, offset, E, scale, xy, s_vert, se
             d[i] = T_cam[m, i, 0] * rx + T_cam[m, i, 1] * ry + T_cam[m, i, 2] * rz
             cn += T_cam[m, i, 3] * normal[i]
         n_ray = n_cam[0] * rx + n_cam[1] * ry + n_cam[2] * rz
-        lam = (offset - cn) / n_ray
+        H = cn - offset  # the camera's height over the plane (signed)
+        lam = -H / n_ray
         sl = scale * lam
         px, py = 0.0, 0.0
         for i in range(3):
@@ -122,7 +123,7 @@ def line_eval(T_cam, image, rays, k_px, normal, offset, E, scale, xy, s_vert, se
             dB[j] = (bsd[0, j] + x * (bsd[1, j] + x * bsd[2, j])) / knot_spacing
             w += B[j] * coefs[k0 + j]
             dw += dB[j] * coefs[k0 + j]
-        k = k_px[p]
+        k = k_px[p] * height0[p] / (scale * H)  # px per metre at this state (rho k_px)
         ep = k * ((px - r0) * nx + (py - r1) * ny - w)
         e[p] = ep
         rw[p] = robust_weight(abs(ep) / pixel_sigma, robust, robust_k)
@@ -148,8 +149,8 @@ def line_eval(T_cam, image, rays, k_px, normal, offset, E, scale, xy, s_vert, se
         de_cam[0] = k * scale * (g_d * a * rxn0 + lam * rxg0)
         de_cam[1] = k * scale * (g_d * a * rxn1 + lam * rxg1)
         de_cam[2] = k * scale * (g_d * a * rxn2 + lam * rxg2)
-        for i in range(3):
-            de_cam[3 + i] = k * (g_cam[i] + scale * g_d * (-n_cam[i] / n_ray))
+        for i in range(3):  # rho moves with the height: d H / d v = n_cam
+            de_cam[3 + i] = k * (g_cam[i] + scale * g_d * (-n_cam[i] / n_ray)) - ep / H * n_cam[i]
         vdot = 0.0
         for j in range(6):
             acc_bf, acc_x = 0.0, 0.0
@@ -160,7 +161,7 @@ def line_eval(T_cam, image, rays, k_px, normal, offset, E, scale, xy, s_vert, se
             J_cal[p, j] = acc_x
             vdot += acc_bf * V[m, j]
         J_cal[p, 6] = vdot
-        J_cal[p, 7] = k * lam * g_d
+        J_cal[p, 7] = k * lam * g_d - ep / scale
         J_cal[p, 8] = de_cam[2]
         for c in range(m_c):
             acc = 0.0
