@@ -7,13 +7,15 @@ Per point j of image i (contract, "What the estimated numbers mean"):
     lam = (offset - n . c) / (n . d_b)    (meets the nominal plane at p_nom = c + lam d_b)
     p   = c + (1 + dz) lam d_b            (the physical point)
     H   = n . c - offset                  (the camera centre's height over the nominal plane)
-    rho = H0 / ((1 + dz) H)               (H0: that height when k_j was set)
+    rho = (fx / fx0) H0 / ((1 + dz) H)    (H0, fx0: that height and the focal length when k_j was set)
     e_j = rho k_j [ (p2 - r(s)) . n(s) - w(s) ],  p2 = in-plane coordinates of p, s its foot point
 
 ``k_j`` (px/m) turns metres across the curve into pixels along the image row,
 the direction the detector measures, so residuals are in pixels. It is fixed
 when the images are built; ``rho`` carries it to the current state (a point
-at (1 + dz) H instead of H0 spans proportionally fewer pixels per metre). Why
+at (1 + dz) H instead of H0 spans proportionally fewer pixels per metre, and
+the focal length when the intrinsics are refined): a pixel's offset from the
+curve then weighs the same at every state. Why
 ``rho`` must be there: a distance in metres holds the measured pixel in its
 Jacobian along every direction that scales the reconstruction (dz, the
 camera's height), so with fixed weights the noise sits in the regressor
@@ -180,18 +182,37 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     """
     if flange is None:
         flange = exposure_flange_poses(robot, joints[0], joints[1], images.stamps + dt, params, c, compiled=compiled)
-    T_bf, V, J_c, J_q, w2 = flange
     XR = X @ rot_z(da)
-    T_cam = T_bf @ XR  # (M, 4, 4)
-    img, rays, n = images.image, images.rays, plane.normal
+    T_cam = flange[0] @ XR  # (M, 4, 4)
+    rays = images.rays
     with_theta = theta is not None and images.drays_dtheta is not None
+    k_px = images.k_px
     if with_theta:
         rays = rays.copy()
         rays[:, :2] += images.drays_dtheta @ (np.asarray(theta) - images.theta0)
+        # The px per metre follow the focal length too (u is measured along the row: fx), or the residuals
+        # shrink as fx grows: the live demo's fx ran 4.6 % off, X 32 mm, dz 20 sigma.
+        k_px = k_px * (theta[0] / images.theta0[0])
     if compiled:
-        return _line_residuals_compiled(images, rays, T_cam, XR, plane, curve, flange, dz=dz, da=da, coefs=coefs,
-                                        pixel_sigma=pixel_sigma, robust=robust, robust_k=robust_k,
-                                        jacobians=jacobians, s_guess=s_guess, with_theta=with_theta)
+        ev = _line_residuals_compiled(images, rays, k_px, T_cam, XR, plane, curve, flange, dz=dz, da=da,
+                                      coefs=coefs, pixel_sigma=pixel_sigma, robust=robust, robust_k=robust_k,
+                                      jacobians=jacobians, s_guess=s_guess, with_theta=with_theta)
+    else:
+        ev = _line_residuals_numpy(images, rays, k_px, T_cam, XR, plane, curve, flange, dz=dz, da=da, coefs=coefs,
+                                   pixel_sigma=pixel_sigma, robust=robust, robust_k=robust_k, jacobians=jacobians,
+                                   s_guess=s_guess, with_theta=with_theta)
+    if with_theta and ev.J_cal is not None:
+        ev.J_cal[:, ev.J_cal.shape[1] - images.drays_dtheta.shape[2]] += ev.e / theta[0]  # d rho / d fx
+    return ev
+
+
+def _line_residuals_numpy(images: LineImages, rays: np.ndarray, k_px: np.ndarray, T_cam: np.ndarray,
+                          XR: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, flange: tuple, *, dz: float,
+                          da: float, coefs: np.ndarray, pixel_sigma: float, robust: str, robust_k: float,
+                          jacobians: bool, s_guess: np.ndarray | None, with_theta: bool) -> LineEvaluation:
+    """The reference of ``factors.kernels.line.line_eval``: ``line_residuals`` in numpy, point by point."""
+    _, V, J_c, J_q, w2 = flange
+    img, n = images.image, plane.normal
     R = T_cam[img, :3, :3]
     n_cam = (np.swapaxes(T_cam[:, :3, :3], 1, 2) @ n)[img]  # plane normal in the camera frame
     n_ray = np.einsum("pi,pi->p", n_cam, rays)
@@ -206,7 +227,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     idx, B, dB = curve.basis(s)
     w = np.sum(B * coefs[idx], axis=1)
     rho = images.height0 / (scale * H)
-    k = rho * images.k_px  # px per metre at this state
+    k = rho * k_px  # px per metre at this state
     e = k * (np.einsum("ij,ij->i", p2 - r, nrm) - w)
     rw = sqrt_weights(np.abs(e) / pixel_sigma, robust, robust_k) ** 2
     if not jacobians:
@@ -241,7 +262,7 @@ def line_residuals(images: LineImages, joints: tuple[np.ndarray, np.ndarray], ro
     return LineEvaluation(e, J_cal, idx, -B * k[:, None], de_bf, J_q, w2, rw, s)
 
 
-def _line_residuals_compiled(images: LineImages, rays: np.ndarray, T_cam: np.ndarray, XR: np.ndarray,
+def _line_residuals_compiled(images: LineImages, rays: np.ndarray, k_px: np.ndarray, T_cam: np.ndarray, XR: np.ndarray,
                              plane: PlaneFrame, curve: ReferenceCurve, flange: tuple, *, dz: float, da: float,
                              coefs: np.ndarray, pixel_sigma: float, robust: str, robust_k: float, jacobians: bool,
                              s_guess: np.ndarray | None, with_theta: bool) -> LineEvaluation:
@@ -262,7 +283,7 @@ def _line_residuals_compiled(images: LineImages, rays: np.ndarray, T_cam: np.nda
     n_th = images.drays_dtheta.shape[2] if with_theta else 0
     drays = np.ascontiguousarray(images.drays_dtheta, dtype=float) if with_theta else np.zeros((0, 2, 0))
     e, rw, s, J_cal, idx, J_coef, de_bf = kernel.line_eval(
-        T_cam, img, rays, _c(images.k_px), _c(images.height0), _c(plane.normal), float(plane.offset),
+        T_cam, img, rays, _c(k_px), _c(images.height0), _c(plane.normal), float(plane.offset),
         _c(plane.E), scale, _c(curve.xy), _c(curve.s), _c(curve.seg_tangent), float(curve.knot_spacing),
         int(curve.n_coefficients),
         _BSPLINE, _BSPLINE_D, np.ascontiguousarray(coefs, dtype=float), np.ascontiguousarray(s_guess, dtype=float),
