@@ -82,7 +82,6 @@ def _crbs(est, estimate: dict, truth: dict) -> dict:
 
 
 def run_seed(seed: int, n_candidates: int) -> dict:
-    from eyesync.service.estimator import Estimator
     from eyesync.service.planning import PlanConfig, criterion_with, plan_views, planning_state, views_information
     from eyesync.simdata.board import T_BASE_TARGET_TRUE, BoardScenario, board_object_points
 

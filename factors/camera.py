@@ -177,3 +177,22 @@ def camera_from_dict(d: dict) -> Camera:
         return Camera(int(d["width"]), int(d["height"]), np.asarray(d["K"], dtype=float), np.asarray(d["dist"], dtype=float))
     except KeyError as e:
         raise EyesyncError(f"camera is missing field {e}") from None
+
+
+def look_at(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, roll_rad) -> np.ndarray:
+    """Camera orientations (..., 3, 3) whose optical axis z points from ``p_eye`` to ``p_aim`` (..., 3) (m),
+    image x as near ``x_hint`` (3,) as z allows, then turned by ``roll_rad`` (...) about z.
+
+    Where ``x_hint`` lies along z, the frame's y axis stands in for it.
+    """
+    from scipy.spatial.transform import Rotation
+
+    z = np.asarray(p_aim, dtype=float) - np.asarray(p_eye, dtype=float)
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    x_hint = np.asarray(x_hint, dtype=float)
+    x = x_hint - (z @ x_hint)[..., None] * z
+    fallback = np.array([0.0, 1.0, 0.0]) - z[..., 1:2] * z
+    x = np.where(np.linalg.norm(x, axis=-1, keepdims=True) < 1e-6, fallback, x)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    R = np.stack([x, np.cross(z, x), z], axis=-1)
+    return R @ Rotation.from_euler("z", np.asarray(roll_rad, dtype=float)[..., None]).as_matrix()

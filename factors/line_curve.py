@@ -272,7 +272,7 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
 
 
 def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, threshold_px: float,
-                   degree: int = 3, iterations: int = 6, scale_px: float = 2.0) -> np.ndarray:
+                   degree: int = 3, iterations: int = 6, scale_px: float = 2.0, *, compiled: bool = True) -> np.ndarray:
     """Points far from their own image's smooth line, found without any calibration.
 
     A followed line is smooth across one image, so each image's ``u(v)`` is fitted
@@ -287,8 +287,19 @@ def image_outliers(points_uv: np.ndarray, image: np.ndarray, n_images: int, thre
         Pixels, grouped by image.
     image : ndarray, shape (P,)
         Image index of each point, sorted.
+    compiled : bool
+        The per-image loop as one compiled kernel (``factors.kernels.outliers``: a live frame's 0.5 ms
+        of small numpy calls in ~10 us); ``False``: the numpy reference below.
     """
     v, u = points_uv[:, 1], points_uv[:, 0]
+    if compiled:
+        from eyesync.factors.kernels import outliers as kernel
+
+        starts = np.searchsorted(image, np.arange(n_images))
+        counts = np.diff(np.append(starts, len(image)))
+        return kernel.image_outliers(np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(v, dtype=float),
+                                     starts.astype(np.int64), counts.astype(np.int64), float(threshold_px),
+                                     int(degree), int(iterations), float(scale_px))
     eye = 1e-9 * np.eye(degree + 1)
     if n_images == 1:  # one live frame: the same fit on plain 2-D arrays, a fraction of the calls' overhead
         A = ((v - v.mean()) / 500.0)[:, None] ** np.arange(degree + 1)

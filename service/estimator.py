@@ -129,8 +129,8 @@ class Estimator:
                 self._early_joints.append(msg)
                 self._clock.accepted(msg)
                 return
-            if not self.joints.add(msg):
-                raise MessageError("duplicate", f"joint_states: seq {msg.seq} received twice")
+            check_seq(topic, msg, self.joints.seen)
+            self.joints.add(msg)
             self._clock.accepted(msg)
             self._newest_joint = max(self._newest_joint, msg.stamp)
         elif isinstance(msg, TargetDetection):
@@ -384,7 +384,7 @@ class Estimator:
                             self.setup.line_plane_normal, self.setup.line_plane_offset), pixel_sigma=spec.pixel_sigma,
                             joint_sigma=spec.joint_sigma, robust=self.config.robust, robust_k=self.config.robust_k)
         state = LineState(X, 0.0, 0.0, 0.0, None, np.zeros(0), theta if refine else None)
-        return LineAnchor.from_board(system, state, cov.jointCovariance(keys),
+        return LineAnchor.from_board(system, state, cov.marginal_information(keys),
                                      (cfg.dt_prior_sigma, cfg.dz_prior_sigma, cfg.da_prior_sigma), theta,
                                      spec.camera.skew, max(cfg.outlier_px, 8 * spec.pixel_sigma), cfg.knot_spacing,
                                      cfg.offset_prior_sigma, cfg.smoothness_sigma)

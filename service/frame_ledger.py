@@ -8,6 +8,7 @@ A line frame (``camera/line``) goes through these states (``Frame.state``)::
     FOLDING  --no live estimate, a fold error, or the fold could not use it-->  HELD
     READY    --the adopted batch or the solver process had it already-->  LIVE (no fold)
     LIVE / HELD  --refolded into a batch answer being adopted-->  LIVE (when the adoption ends)
+    HELD     --a first batch answer switched in before it was refolded-->  READY
 
 and leaves the ledger once a batch answer that used it (``used_by_batch``) has been adopted. ``HELD``
 frames wait for a batch solve: the live estimate does not include them.
@@ -232,9 +233,15 @@ class FrameLedger:
         if not waiting and used:
             self.adoption.into.update(f.index for f in frames)
 
-    def finish_adoption(self, now_ns: int) -> Adoption:
-        """The answer being adopted replaces the batch answer and the live estimate: its frames are due."""
+    def finish_adoption(self, now_ns: int, *, requeue: bool = False) -> Adoption:
+        """The answer being adopted replaces the batch answer and the live estimate: its frames are due.
+
+        ``requeue``: the frames still to refold into it are READY again (the live fold takes them, oldest
+        first) instead of waiting for the next batch answer: a first answer switches in at once.
+        """
         a, self.adoption = self.adoption, None
+        left = set(a.redo) if requeue else set()
+        requeued = []
         self.batch, self._in_live, self.live_overlap = a.batch, a.done, a.overlap
         keep = []
         for f in self._unbatched:
@@ -249,9 +256,13 @@ class FrameLedger:
             if f.index in a.into or f.index in a.done:
                 f.state = LIVE
                 self._due.append((f.arrival_ns, f))
+            elif f in left:
+                f.state, f.ready_ns = READY, now_ns
+                requeued.append(f)
             else:
                 self._hold(f, now_ns)  # not in the new live estimate: waits for the next batch
         self._unbatched = keep
+        self._ready = sorted(requeued, key=lambda f: f.index) + self._ready
         targets = []
         for index, t in self._targets:
             if index < a.batch.n_messages:

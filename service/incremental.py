@@ -32,6 +32,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import logging
+import time
 
 import gtsam
 import numpy as np
@@ -41,7 +42,7 @@ from eyesync.factors.gaussian import (GaussianPrior, NotPositiveDefinite, covari
                                       scaled_cholesky, solve)
 from eyesync.factors.line_curve import ReferenceCurve
 from eyesync.service.estimate import hand_eye_covariance_flange
-from eyesync.service.graph import COEF_KEY, INTRINSICS_KEY, OFFSETS_KEY
+from eyesync.service.graph import COEF_KEY
 from eyesync.service.line_problem import line_images_from, line_points_at
 from eyesync.service.line_system import LineState, LineSystem
 from eyesync.service.line_variables import calibration_blocks, calibration_x0, curve_block
@@ -136,19 +137,21 @@ class LineAnchor:
                    offset_prior_sigma, smoothness_sigma, stamp_limit=stamp_limit)
 
     @classmethod
-    def from_board(cls, system: LineSystem, state: LineState, cov: np.ndarray, prior_sigmas: tuple[float, float, float],
+    def from_board(cls, system: LineSystem, state: LineState, info_board: np.ndarray,
+                   prior_sigmas: tuple[float, float, float],
                    theta: np.ndarray, skew: float, outlier_px: float, knot_spacing: float,
                    offset_prior_sigma: float, smoothness_sigma: float) -> "LineAnchor":
         """The anchor before any line solve: the board solution, dt, dz, da at their priors, no curve yet.
 
-        ``cov``: the board solve's marginal covariance over ``[X, theta]`` (theta when refined);
+        ``info_board``: the board solve's marginal information over ``[X, theta]`` (theta when refined;
+        a Schur complement of its information, not the inverse of a covariance block);
         ``prior_sigmas``: those of dt, dz, da. The first line frames start the curve (``IncrementalLine``),
         so they enter the live estimate before the first batch solve that has line data.
         """
         n = state.n_cal
         info = np.zeros((n, n))
         cal = np.concatenate([np.arange(6), np.arange(n - (len(state.theta) if state.theta is not None else 0), n)])
-        info[np.ix_(cal, cal)] = information_from_covariance(cov, pseudo=True)  # all a board solve hands over
+        info[np.ix_(cal, cal)] = info_board  # all a board solve hands over
         info[6:9, 6:9] = np.diag(1.0 / np.asarray(prior_sigmas) ** 2)
         return cls(system, state, _anchor_prior(state, info), np.asarray(theta), skew, outlier_px, offset_prior_sigma,
                    smoothness_sigma, knot_spacing, stamp_limit=-np.inf)  # the board solve had no line frame
@@ -439,15 +442,16 @@ class Refolded:
 
 
 def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
-              joints: tuple[np.ndarray, np.ndarray], live: IncrementalLine | None = None
-              ) -> tuple[IncrementalLine, list[int]]:
+              joints: tuple[np.ndarray, np.ndarray], live: IncrementalLine | None = None, *,
+              deadline: float = np.inf) -> tuple[IncrementalLine, list[int]]:
     """A new anchor's live updater with the line frames it has not seen folded in.
 
     ``frames``: (index in the service's stream, detection) of the frames the anchor's batch solve did not
     use (and ``live``, if given, has not folded yet); those whose joint states have all arrived
     (``JOINTS_AFTER`` samples past ``stamp + dt``, the service's rule) are folded, ``REFOLD_CHUNK`` at a
-    time as the service would. Returns the updater and the indices folded now (the others the service
-    folds when their joint states come).
+    time as the service would, the oldest first, until ``time.perf_counter()`` passes ``deadline``.
+    Returns the updater and the indices folded now (the service folds the others: those whose joint
+    states had not come, and those past the deadline).
     """
     live = IncrementalLine(anchor) if live is None else live
     stamps = joints[0]
@@ -455,6 +459,8 @@ def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
         return live, []
     lag = anchor.state.dt + JOINTS_AFTER * joint_step(stamps)
     ready = sorted((f for f in frames if f[1].stamp + lag <= stamps[-1]), key=lambda f: f[0])
-    for a in range(0, len(ready), REFOLD_CHUNK):
-        live.fold([d for _, d in ready[a:a + REFOLD_CHUNK]], joints)
-    return live, [i for i, _ in ready]
+    done = 0
+    while done < len(ready) and time.perf_counter() < deadline:
+        live.fold([d for _, d in ready[done:done + REFOLD_CHUNK]], joints)
+        done += REFOLD_CHUNK
+    return live, [i for i, _ in ready[:done]]

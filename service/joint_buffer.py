@@ -1,7 +1,8 @@
 """Joint states in robot-clock order, with interpolation at camera times.
 
 Messages may arrive out of order, twice, or not at all; the buffer keeps them
-sorted by stamp, drops duplicates (same ``seq`` and stamp: ``SeqWindow``) and counts gaps in ``seq``.
+sorted by stamp and remembers what it holds in ``seen`` (a ``SeqWindow``: the caller refuses
+duplicates with ``messages.check_seq``, the one rule of every topic).
 """
 
 from __future__ import annotations
@@ -21,19 +22,15 @@ class JointBuffer:
         self._stamps: list[float] = []
         self._seqs: list[int] = []
         self._positions: list[np.ndarray] = []
-        self._seen = SeqWindow(None)
-        self.duplicates = 0
+        self.seen = SeqWindow(None)  # the seqs and stamps held (rebuilt by ``prune``)
         self.out_of_order = 0
         self._cache = None
 
     def __len__(self) -> int:
         return len(self._stamps)
 
-    def add(self, js: JointState) -> bool:
-        """Insert one state; ``False`` (and counted) for a duplicate (``SeqWindow``: same seq and stamp)."""
-        if self._seen.check(js.seq, js.stamp) is not None:
-            self.duplicates += 1
-            return False
+    def add(self, js: JointState) -> None:
+        """Insert one state that ``seen`` has just accepted (``messages.check_seq``)."""
         i = bisect.bisect_right(self._stamps, js.stamp)
         if i < len(self._stamps):
             self.out_of_order += 1
@@ -41,7 +38,6 @@ class JointBuffer:
         self._seqs.insert(i, js.seq)
         self._positions.insert(i, js.position)
         self._cache = None
-        return True
 
     def prune(self, keep: np.ndarray) -> int:
         """Drop the states where ``keep`` (M,) bool is False (their seqs are forgotten too). Returns the count."""
@@ -49,9 +45,9 @@ class JointBuffer:
         self._stamps = [t for t, k in zip(self._stamps, keep) if k]
         self._positions = [q for q, k in zip(self._positions, keep) if k]
         self._seqs = [n for n, k in zip(self._seqs, keep) if k]
-        self._seen = SeqWindow(None)
+        self.seen = SeqWindow(None)
         for seq, stamp in zip(self._seqs, self._stamps):
-            self._seen.check(seq, stamp)
+            self.seen.check(seq, stamp)
         self._cache = None
         return int((~keep).sum())
 

@@ -667,7 +667,7 @@ def _parse_robot(x) -> tuple[Robot, dict | None]:
     if robot.get("T_last_flange") is not None:
         T_last = _matrix(robot["T_last_flange"], 4, 4, "robot.T_last_flange")
         if np.any(T_last[3] != [0.0, 0.0, 0.0, 1.0]):
-            raise MessageError("out_of_range", f"robot.T_last_flange last row must be [0, 0, 0, 1]")
+            raise MessageError("out_of_range", "robot.T_last_flange last row must be [0, 0, 0, 1]")
         T_last[:3, :3] = _proper_rotation(T_last[:3, :3], "robot.T_last_flange")
     sigma = _parse_kinematic_sigma(robot.get("kinematic_sigma"), len(dh))
     return Robot.from_dh(links, convention, T_last, names), sigma

@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.board_factor import board_factor, board_residual
-from eyesync.factors.camera import Camera
+from eyesync.factors.camera import Camera, look_at
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.identifiability import data_information, identifiable_subset
 from eyesync.factors.kinematics import Robot, se3_log
@@ -342,18 +342,6 @@ def _x_sigma(info: np.ndarray, state: PlanningState, keep: np.ndarray) -> dict:
 # --- candidates ----------------------------------------------------------------------------------
 
 
-def _look_at(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, roll_rad: float) -> np.ndarray:
-    """Rotation (3, 3) whose z points from ``p_eye`` to ``p_aim``, x near ``x_hint`` turned by ``roll_rad`` about z."""
-    z = (p_aim - p_eye) / np.linalg.norm(p_aim - p_eye)
-    x = x_hint - (x_hint @ z) * z
-    if np.linalg.norm(x) < 1e-6:
-        x = np.array([0.0, 1.0, 0.0]) - z[1] * z
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll_rad), np.sin(roll_rad)
-    return np.column_stack([x, y, z]) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def default_distance(camera: Camera, p_target: np.ndarray) -> tuple[float, float]:
     """The board's longest side spanning the image's longest side, to twice that far (m)."""
     extent = float(np.max(p_target.max(axis=0) - p_target.min(axis=0)))
@@ -382,7 +370,7 @@ def sample_camera_poses(p_target: np.ndarray, cfg: PlanConfig, distance_m: tuple
         p_eye = centre + dist[i] * direction
         p_aim = centre + np.append(rng.uniform(-jitter, jitter, size=2), 0.0)
         out[i] = np.eye(4)
-        out[i, :3, :3] = _look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll[i])
+        out[i, :3, :3] = look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll[i])
         out[i, :3, 3] = p_eye
     return out
 

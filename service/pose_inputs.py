@@ -23,7 +23,8 @@ from eyesync.factors.initialisation import board_pose_in_base, board_pose_pnp, h
 from eyesync.factors.pose_pair_factor import pose_pair_factor, pose_pair_residual
 from eyesync.service.estimate import make_estimate
 from eyesync.service.graph import DT_KEY, INTRINSICS_KEY, TARGET_KEY, X_KEY, Problem, ProblemSpec, intrinsics_prior_sigmas
-from eyesync.service.messages import FlangePose, MessageError, Setup, TargetDetection, TargetPose
+from eyesync.service.joint_buffer import SeqWindow
+from eyesync.service.messages import FlangePose, Setup, TargetDetection, TargetPose, check_seq
 from eyesync.service.solver import levenberg_marquardt, marginals
 
 log = logging.getLogger(__name__)
@@ -61,16 +62,13 @@ class PoseInputs:
 
     flange: list[FlangePose] = field(default_factory=list)
     targets: list[TargetPose] = field(default_factory=list)
-    # A duplicate is the same message twice: seq and stamp both seen (a restarted sender counting from 0
-    # again sends new stamps, and its data is kept).
-    _seen: dict = field(default_factory=lambda: {"flange_pose": set(), "camera/target_pose": set()})
+    # Duplicates by every topic's rule (``messages.check_seq``: seq and stamp both seen; a restarted sender
+    # counting from 0 again sends new stamps, and its data is kept).
+    _seen: dict = field(default_factory=lambda: {"flange_pose": SeqWindow(None), "camera/target_pose": SeqWindow(None)})
 
     def add(self, topic: str, msg: FlangePose | TargetPose) -> None:
         """Keep one message; the same one twice is a MessageError ``duplicate``."""
-        seen = self._seen[topic]
-        if (msg.seq, msg.stamp) in seen:
-            raise MessageError("duplicate", f"{topic}: seq {msg.seq} received twice")
-        seen.add((msg.seq, msg.stamp))
+        check_seq(topic, msg, self._seen[topic])
         (self.flange if isinstance(msg, FlangePose) else self.targets).append(msg)
 
     def flange_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -66,6 +66,11 @@ def trim_heap() -> None:
         pass
 
 
+# s the solver process spends folding frames into a new answer before sending it (at 5x real time ~200-400
+# frames come during a solve, 30-80 ms of folding).
+REFOLD_BUDGET_S = 0.15
+
+
 def _child(conn: Connection, nice: int = 0) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if nice:
@@ -111,12 +116,15 @@ def _child(conn: Connection, nice: int = 0) -> None:
                 anchor = estimator.last_line_anchor
                 seconds = time.perf_counter() - t0
                 stop = _take_pending(conn, take)
-                live = _refold(anchor, estimator, recent, n)
+                # Bounded: refolding thousands of frames into a first anchor made its answer 9 s late at 5x
+                # real time; the service folds what is left, a few per pass.
+                deadline = time.perf_counter() + REFOLD_BUDGET_S
+                live = _refold(anchor, estimator, recent, n, deadline=deadline)
                 for _ in range(3):  # and those that came meanwhile: the service is left with a few
-                    if stop or live is None or not conn.poll(0):
+                    if stop or live is None or not conn.poll(0) or time.perf_counter() >= deadline:
                         break
                     stop = _take_pending(conn, take)
-                    live = _refold(anchor, estimator, recent, n, live)
+                    live = _refold(anchor, estimator, recent, n, live, deadline=deadline)
                 conn.send(("solved", n, est, anchor, seconds, live))
                 trim_heap()
                 if stop:
@@ -173,7 +181,7 @@ def _take_pending(conn: Connection, take) -> bool:
 
 
 def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int,
-            done: Refolded | None = None) -> Refolded | None:
+            done: Refolded | None = None, *, deadline: float = np.inf) -> Refolded | None:
     """The frames the solve of the first ``n`` messages did not use (and ``done`` has not folded yet),
     folded at its anchor: in this process, not the service's worker (at 5x real time ~200-400 frames
     after each solve, 30-80 ms of it)."""
@@ -190,7 +198,7 @@ def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int,
     frames = [f for f in recent if not used(f) and f[0] not in seen]
     try:
         live, folded = refold_at(anchor, frames, (estimator.joints.stamps, estimator.joints.positions),
-                                 done.live if done is not None else None)
+                                 done.live if done is not None else None, deadline=deadline)
     except EyesyncError as err:  # the service folds them itself
         log.warning("refold at the new anchor failed: %s", err)
         return None

@@ -49,8 +49,8 @@ from eyesync.service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalL
 from eyesync.service.joint_buffer import JointWindow, SeqWindow
 from eyesync.service.log import LogError, read_log
 from eyesync.service.log_process import SET_ASIDE_SUFFIX, LogProcess, log_files
-from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup,
-                              joint_state_in_robot_order, parse)
+from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, accept_setup,
+                              check_seq, joint_state_in_robot_order, parse)
 from eyesync.service.planning import next_views_advice
 from eyesync.service.plausibility import RobotClock, check_setup
 from eyesync.service.relinearizer import Relinearizer, Solved, trim_heap
@@ -337,18 +337,14 @@ class EyesyncService:
     def _validate(self, topic: str, payload: bytes):
         msg = parse(topic, payload)
         if isinstance(msg, Setup):
-            if self.setup is not None and msg.raw != self.setup.raw:
-                raise MessageError("setup_conflict", "setup: a different Setup arrived after the first; kept the first")
-            if self.setup is None:
-                check_setup(msg)  # service/plausibility.py, as the batch solver's Estimator checks it
-            self.setup = msg  # the same Setup again (a bridge that reconnected) is harmless
+            if accept_setup(self.setup, msg):  # the rules the batch solver's Estimator applies (messages.py)
+                check_setup(msg)  # service/plausibility.py
+                self.setup = msg
         else:
             if isinstance(msg, JointState) and self.setup is not None:
                 msg = joint_state_in_robot_order(msg, self.setup.robot)
             self._clock.check(msg, self.setup)
-            reason = self._seqs[topic].check(msg.seq, getattr(msg, "stamp", None))
-            if reason is not None:
-                raise MessageError(reason, f"{topic}: seq {msg.seq} {'received twice' if reason == 'duplicate' else 'older than the duplicate window'}")
+            check_seq(topic, msg, self._seqs[topic])
             self._clock.accepted(msg)
         return msg
 
@@ -731,7 +727,12 @@ class EyesyncService:
             live = IncrementalLine(got.anchor) if got.anchor is not None else None
         # a newer answer replaces one still being taken
         self._ledger.begin_adoption(_batch_ref(got), done=done, final=final, payload=_Taking(got, live))
-        self._continue_adoption(np.inf if final or self._live is None else _ADOPT_BUDGET_S)
+        if self._live is None and not final:
+            # Nothing live to publish meanwhile: switch at once; the live fold takes the frames left, oldest
+            # first (refolding them all here first held a first answer back for seconds at 5x real time).
+            self._finish_adoption(requeue=True)
+            return
+        self._continue_adoption(np.inf if final else _ADOPT_BUDGET_S)
 
     def _continue_adoption(self, budget_s: float) -> None:
         """Refold frames into the batch answer being taken for about ``budget_s``; switch to it when done."""
@@ -752,10 +753,15 @@ class EyesyncService:
         taking.work_s += time.perf_counter() - t0
         if a.redo and taking.live is not None:
             return
+        self._finish_adoption()
+
+    def _finish_adoption(self, *, requeue: bool = False) -> None:
+        """The batch answer being taken replaces the batch answer and the live estimate."""
+        taking = self._ledger.adoption.payload
         if taking.got is not self._batch and self._diverged_seen:  # a batch answer (not a live second pass)
             self._divergence["relinearized_after_divergence"] += 1
             self._diverged_seen = False
-        self._ledger.finish_adoption(time.time_ns())
+        self._ledger.finish_adoption(time.time_ns(), requeue=requeue)
         self._batch, self._live = taking.got, taking.live
         self._divergence["sigma"] = 0.0  # a new linearization point: measured again at the next publish
         self._adopt_s.append(taking.work_s)

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from eyesync.factors.camera import Camera
+from eyesync.factors.camera import Camera, look_at
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import KR6_R900_NOMINAL, ROBOTS, Robot
 from eyesync.factors.line_factor import rot_z
@@ -228,17 +228,6 @@ def _wrap(q: np.ndarray) -> np.ndarray:
     return (q + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def _look_at(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, roll_rad: float) -> np.ndarray:
-    """Rotation whose z points from ``p_eye`` to ``p_aim``, x near ``x_hint`` turned by ``roll_rad`` about z."""
-    z = p_aim - p_eye
-    z /= np.linalg.norm(z)
-    x = x_hint - (x_hint @ z) * z
-    x /= np.linalg.norm(x)
-    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])  # z cross x
-    R = np.column_stack([x, y, z])
-    return R @ rot_z(roll_rad)[:3, :3]
-
-
 def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """The angle (rad) of ``Ra^T Rb``: scipy's SO(3) log, sound near 0 and pi (an arccos of the trace is not)."""
     return float(Rotation.from_matrix(Ra.T @ Rb, assume_valid=True).magnitude())
@@ -256,7 +245,7 @@ def _sample_camera_pose(rng: np.random.Generator, p_target: np.ndarray) -> np.nd
     p_eye = centre + distance * direction
     # Aim a little off the centre so the board is not always in the middle of the image.
     p_aim = centre + np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0])
-    return _pose(_look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll), p_eye)
+    return _pose(look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll), p_eye)
 
 
 def _corners_visible(camera: Camera, T_camera_target: np.ndarray, p_target: np.ndarray) -> bool:

@@ -48,9 +48,8 @@ from typing import Callable
 import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
-from eyesync.factors.camera import Camera
+from eyesync.factors.camera import Camera, look_at
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import KR6_R900_NOMINAL, ROBOTS, Robot, ik_batch
 from eyesync.factors.line_factor import rot_z
@@ -1021,16 +1020,6 @@ class MovingBoardScenario:
                     raise ValueError(f"intrinsics_sigma[{key!r}] must be one of f, c, dist and >= 0, got {value!r}")
 
 
-def _look_at_batch(p_eye: np.ndarray, p_aim: np.ndarray, x_hint: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
-    """Rotations (N, 3, 3): z from ``p_eye`` to ``p_aim`` (N, 3), x near ``x_hint`` (3,) turned by ``roll_rad`` (N,)."""
-    z = p_aim - p_eye
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    x = x_hint - (z @ x_hint)[:, None] * z
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    R = np.stack([x, np.cross(z, x), z], axis=2)
-    return R @ Rotation.from_euler("z", np.asarray(roll_rad)[:, None]).as_matrix()
-
-
 def _orbit_path(rng: np.random.Generator, duration: float) -> _CameraPath:
     """A smooth random camera path above the board, always looking at (near) its centre.
 
@@ -1069,7 +1058,7 @@ def _orbit_path(rng: np.random.Generator, duration: float) -> _CameraPath:
         p_eye = centre + distance[:, None] * direction  # above the board face (base z up)
         p_aim = centre + 0.015 * np.column_stack([np.sin(w[:, 4]), np.sin(w[:, 5]), np.zeros(len(w))])
         T = np.zeros((len(w), 4, 4))
-        T[:, :3, :3] = _look_at_batch(p_eye, p_aim, T_BASE_TARGET_TRUE[:3, 0], roll)
+        T[:, :3, :3] = look_at(p_eye, p_aim, T_BASE_TARGET_TRUE[:3, 0], roll)
         T[:, :3, 3] = p_eye
         T[:, 3, 3] = 1.0
         return T

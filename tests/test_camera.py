@@ -1,6 +1,7 @@
 import cv2
 import gtsam
 import numpy as np
+import pytest
 
 from eyesync.factors.camera import Camera, project
 
@@ -64,3 +65,20 @@ def test_in_image_mask():
     cam = _camera()
     uv = np.array([[-0.5, 0.0], [10.0, 10.0], [1391.5, 1039.5], [1392.0, 10.0]])
     assert cam.in_image(uv).tolist() == [True, True, True, False]
+
+
+def test_look_at_points_the_optical_axis_and_keeps_x_near_the_hint():
+    from eyesync.factors.camera import look_at
+
+    eye, aim = np.array([[0.1, 0.2, 0.5], [0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    R = look_at(eye, aim, np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.3]))
+    for Ri, e, a, roll in zip(R, eye, aim, (0.0, 0.3)):
+        np.testing.assert_allclose(Ri.T @ Ri, np.eye(3), atol=1e-12)
+        assert np.linalg.det(Ri) == pytest.approx(1.0)
+        np.testing.assert_allclose(Ri[:, 2], (a - e) / np.linalg.norm(a - e), atol=1e-12)
+    assert R[0][:, 0] @ [1.0, 0.0, 0.0] > 0.9  # x as near the hint as z allows
+    np.testing.assert_allclose(R[1][:, 0], [np.cos(0.3), -np.sin(0.3), 0.0], atol=1e-12)  # z = -e_z, then rolled
+    single = look_at(eye[0], aim[0], np.array([1.0, 0.0, 0.0]), 0.0)
+    np.testing.assert_allclose(single, R[0], atol=1e-15)
+    along = look_at(np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), 0.0)  # hint along z
+    np.testing.assert_allclose(along[:, 0], [0.0, 1.0, 0.0], atol=1e-12)

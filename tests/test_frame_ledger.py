@@ -91,6 +91,23 @@ def test_not_placed_in_time_and_no_live_estimate_hold_the_frame():
     assert sorted(ledger.published()) == [0, 1]
 
 
+def test_a_first_answer_switched_in_at_once_gives_its_frames_back_to_the_live_fold():
+    ledger = FrameLedger()
+    held = _frames(ledger, [0.1, 0.2, 0.3], first_index=5, arrival_ns=0)
+    ledger.place(1.0, LAG, now_ns=0, max_wait_s=1.0)
+    ledger.not_folded(ledger.take_ready(16), now_ns=0)  # no live estimate yet: held
+    newer = _frames(ledger, [0.4], first_index=8, arrival_ns=3)
+    ledger.place(1.0, LAG, now_ns=1, max_wait_s=1.0)  # ready before the answer comes
+    a = ledger.begin_adoption(BatchRef(5, 0.0), done={6})  # the solver process refolded one of them
+    assert [f.index for f in a.redo] == [5, 7]
+    ledger.finish_adoption(2, requeue=True)
+    assert [f.state for f in held] == [READY, LIVE, READY] and ledger.published() == [1]
+    taken = ledger.take_ready(16)
+    assert taken == [held[0], held[2], newer[0]]  # the oldest first
+    ledger.folded(taken, used=3, waiting=0, now_ns=3)
+    assert sorted(ledger.published()) == [0, 2, 3] and ledger.status(3)["held_for_batch"] == 0
+
+
 def test_frames_waiting_for_joints_when_a_batch_arrives():
     ledger = FrameLedger()
     used, later = _frames(ledger, [1.0, 2.0], arrival_ns=10)  # both wait for their joint states

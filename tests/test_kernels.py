@@ -6,7 +6,7 @@ import pytest
 
 from eyesync.factors.exposure import smooth_joints
 from eyesync.factors.kinematics import KR6_R900_NOMINAL
-from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve
+from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve, image_outliers
 from eyesync.factors.line_factor import LineImages, line_residuals
 from eyesync.service.line_system import LineState, LineSystem
 
@@ -183,3 +183,23 @@ def test_a_new_process_loads_the_cached_kernels_ahead_of_their_first_call():
     n, line_overloads, again = map(int, r.stdout.split())
     assert n >= 1 and line_overloads >= 1  # the line kernel ran in this test module: its code is in the cache
     assert again == 0  # loaded once
+
+
+@pytest.mark.parametrize("seed,n_img", [(0, 1), (1, 40)])
+def test_image_outliers_kernel_equals_numpy(seed, n_img):
+    """Smooth lines with 2 % gross outliers (and one image too short to judge): the same mask both ways."""
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(20, 31, n_img)
+    if n_img > 1:
+        counts[3] = 4  # fewer than degree + 3 points: left alone
+    image = np.repeat(np.arange(n_img), counts)
+    v = np.concatenate([np.sort(rng.uniform(0, 720, c)) for c in counts])
+    u = 640 + rng.normal(0, 50, n_img)[image] + 1e-4 * (v - 360) ** 2 + rng.normal(0, 0.3, len(v))
+    hit = rng.random(len(v)) < 0.02
+    u[hit] += rng.choice([-1, 1], hit.sum()) * rng.uniform(20, 80, hit.sum())
+    uv = np.column_stack([u, v])
+    got = image_outliers(uv, image, n_img, 8.0)
+    ref = image_outliers(uv, image, n_img, 8.0, compiled=False)
+    np.testing.assert_array_equal(got, ref)
+    judged = np.repeat(counts >= 6, counts)
+    np.testing.assert_array_equal(got, hit & judged)

@@ -10,7 +10,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pytest
 import zenoh
 
 from eyesync.factors.errors import EyesyncError

@@ -14,7 +14,7 @@ import zenoh
 
 from eyesync.service.estimator import Estimator
 from eyesync.service.joint_buffer import JointBuffer, SeqWindow, publisher_restarted
-from eyesync.service.messages import JointState
+from eyesync.service.messages import JointState, MessageError, check_seq
 from eyesync.service.server import EyesyncService, ServiceConfig
 from eyesync.service.zenoh_io import ZenohOptions
 from eyesync.simdata.board import BoardScenario, simulate_board
@@ -49,12 +49,22 @@ def test_the_rule():
 def test_joint_buffer_keeps_a_restarted_publishers_states():
     buf = JointBuffer()
     q = np.zeros(6)
-    assert all(buf.add(JointState(stamp=1.0 + 0.01 * i, seq=i, position=q)) for i in range(100))
-    assert all(buf.add(JointState(stamp=3.0 + 0.01 * i, seq=i, position=q)) for i in range(100))
-    assert not buf.add(JointState(stamp=3.5, seq=50, position=q)) and buf.duplicates == 1
+
+    def add(stamp, seq):  # as the Estimator adds one
+        msg = JointState(stamp=stamp, seq=seq, position=q)
+        check_seq("joint_states", msg, buf.seen)
+        buf.add(msg)
+
+    for i in range(100):
+        add(1.0 + 0.01 * i, i)
+    for i in range(100):
+        add(3.0 + 0.01 * i, i)
+    with pytest.raises(MessageError, match="received twice"):
+        add(3.5, 50)
     assert len(buf) == 200
     buf.prune(buf.stamps > 2.0)  # the window is rebuilt from what is kept: still finds duplicates
-    assert not buf.add(JointState(stamp=3.0, seq=0, position=q))
+    with pytest.raises(MessageError, match="received twice"):
+        add(3.0, 0)
 
 
 @pytest.fixture(scope="module")

@@ -56,7 +56,7 @@ def status_through(endpoint: str, robot: str) -> dict | None:
 def test_config_file_listen_endpoint_is_honoured(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = write_config(tmp_path / "service.json5", mode="peer", listen={"endpoints": [endpoint]})
-    with serving(["--robot", "zc1", "--zenoh-config", cfg, "--log-dir", str(tmp_path / "logs")]) as proc:
+    with serving(["--robot", "zc1", "--zenoh-config", cfg, "--log-dir", str(tmp_path / "logs")]):
         status = status_through(endpoint, "zc1")
     assert status is not None and "accepted" in status
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import cv2
-import numpy as np
 
 from eyesync.clients.exports.camera import intrinsics
 from eyesync.clients.exports.frames import Frames, hand_eye

@@ -43,7 +43,7 @@ from eyesync.clients.sim_cell.detectors import (
     board_object_points,
 )
 from eyesync.clients.sim_cell.urdf import FLANGE_LINK_INDEX, write_robot_urdf
-from eyesync.factors.camera import Camera
+from eyesync.factors.camera import Camera, look_at
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import KR6_R900_NOMINAL, ROBOTS
 from eyesync.factors.line_factor import rot_z
@@ -54,7 +54,6 @@ from eyesync.simdata.board import (
     T_BASE_TARGET_TRUE,
     T_FLANGE_CAMERA_TRUE,
     TABLE1_CAMERA,
-    _look_at,
     _rotation_angle,
     _solve_view,
 )
@@ -623,7 +622,7 @@ class SimCell:
             p_eye = centre + d * np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)])
             p_aim = centre + np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), 0.0])
             T_target_camera = np.eye(4)
-            T_target_camera[:3, :3] = _look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll)
+            T_target_camera[:3, :3] = look_at(p_eye, p_aim, np.array([1.0, 0.0, 0.0]), roll)
             T_target_camera[:3, 3] = p_eye
             if not self._sees(np.linalg.inv(T_target_camera), outline, margin_px):
                 continue

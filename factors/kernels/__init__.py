@@ -24,7 +24,7 @@ import logging
 
 log = logging.getLogger(__name__)
 
-MODULES = ("small", "dh", "exposure", "line", "normal", "board")  # in the order they call each other
+MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers")  # in the order they call each other
 
 
 def load_cached() -> int:
