@@ -45,11 +45,9 @@ def estimator_from_log(path: str | Path, config: EstimatorConfig | None = None,
 
     est = Estimator(config)
     if is_rosbag(path):
-        for topic, payload in bag_messages(path, bag, on_problem):
-            est.add(topic, payload)
+        est.add_all(bag_messages(path, bag, on_problem))
         return est
-    for rec in read_log(path, on_problem=on_problem):
-        est.add(rec.topic, rec.data)
+    est.add_all((rec.topic, rec.data) for rec in read_log(path, on_problem=on_problem))
     return est
 
 

@@ -8,6 +8,7 @@ validated at that boundary: a bad one is counted by reason and never used.
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable, Iterable
 import dataclasses
 import logging
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from eyesync.service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY
                            ProblemSpec, build_board_problem, flange_key)
 from eyesync.service.joint_buffer import JointBuffer, SeqWindow
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
-                              accept_setup, check_seq, joint_state_in_robot_order, parse)
+                              accept_setup, check_seq, joint_state_in_robot_order, joint_states_fast, parse)
 from eyesync.service.dense_solver import consider_covariance, levenberg_marquardt_dense
 from eyesync.service.incremental import LineAnchor
 from eyesync.service.line_summary import LineSummary, summarize_images
@@ -36,6 +37,7 @@ from eyesync.service.plausibility import RobotClock, check_message, check_setup
 
 log = logging.getLogger(__name__)
 
+_BULK_JOINT_STATES = 256  # joint states checked together by ``add_all``
 MAX_EARLY_JOINT_STATES = 100_000  # joint states held before the Setup (their joint order needs it)
 MAX_TRIAL_SOLVES = 40  # trial solves spent finding the frames that make a solve fail (Estimator._quarantine)
 
@@ -107,6 +109,47 @@ class Estimator:
             self.rejections.add(topic, err)
             return False
         return True
+
+    def add_all(self, messages: Iterable[tuple[str, object]],
+                on_message: Callable[[int, str, bool], None] | None = None) -> None:
+        """``add`` of ``(topic, payload)`` pairs, the joint states in bulk (``add_joint_states``: a 10-minute
+        log's 150k of them took 9 s one at a time). ``on_message(i, topic, accepted)`` is called after each
+        other message, ``i`` its position among ``messages``.
+
+        The joint states between two Setups are added in their order, a camera message when it comes (before
+        joint states that preceded it by less than a bulk): the live service takes them in that order too,
+        and nothing in a camera message's checks depends on the joint states but a day-wide stamp window.
+        """
+        run: list[bytes] = []
+        for i, (topic, payload) in enumerate(messages):
+            if topic == "joint_states" and type(payload) is bytes:
+                run.append(payload)
+                if len(run) >= _BULK_JOINT_STATES:
+                    self.add_joint_states(run)
+                    run = []
+                continue
+            if run and topic in ("setup", "joint_states"):  # the Setup decides how joint states are read
+                self.add_joint_states(run)
+                run = []
+            accepted = self.add(topic, payload)
+            if on_message is not None:
+                on_message(i, topic, accepted)
+        if run:
+            self.add_joint_states(run)
+
+    def add_joint_states(self, payloads: list[bytes]) -> int:
+        """``add`` of many joint states in order (the log's and the live stream's bulk): at once when all are
+        plainly valid and new (``messages.joint_states_fast``), else one at a time. Returns how many were kept."""
+        parsed = joint_states_fast(payloads) if self.setup is not None and self.setup.robot is not None else None
+        if (parsed is None or parsed[2].shape[1] != self.setup.robot.n_joints
+                or not self._clock.check_joint_batch(parsed[0], parsed[2], self.setup)
+                or not self.joints.seen.check_batch(parsed[1], parsed[0])):
+            return sum(self.add("joint_states", p) for p in payloads)
+        stamps, seqs, positions = parsed
+        self._clock.accepted_batch(stamps)
+        self.joints.add_batch(stamps, seqs, positions)
+        self._newest_joint = max(self._newest_joint, float(stamps.max()))
+        return len(payloads)
 
     def _accept(self, topic: str, msg) -> None:
         if isinstance(msg, Setup):

@@ -39,6 +39,19 @@ class JointBuffer:
         self._positions.insert(i, js.position)
         self._cache = None
 
+    def add_batch(self, stamps: np.ndarray, seqs: np.ndarray, positions: np.ndarray) -> None:
+        """``add`` of states (B,) s, (B,) seqs, (B, n) rad that ``seen.check_batch`` has just accepted."""
+        t, positions = stamps.tolist(), np.array(positions)  # a copy: rows of it are kept
+        positions.flags.writeable = False
+        if (not self._stamps or t[0] >= self._stamps[-1]) and all(b >= a for a, b in zip(t, t[1:])):
+            self._stamps.extend(t)
+            self._seqs.extend(seqs.tolist())
+            self._positions.extend(positions)
+            self._cache = None
+            return
+        for stamp, seq, q in zip(t, seqs.tolist(), positions):
+            self.add(JointState(stamp, seq, q))
+
     def prune(self, keep: np.ndarray) -> int:
         """Drop the states where ``keep`` (M,) bool is False (their seqs are forgotten too). Returns the count."""
         keep = np.asarray(keep, bool)
@@ -116,6 +129,11 @@ class JointWindow:
     def __len__(self) -> int:
         return self._n
 
+    @property
+    def n_joints(self) -> int | None:
+        """The joints per state it holds (None: none yet)."""
+        return self._q.shape[1] if self._n else None
+
     def add(self, stamp: float, position: np.ndarray) -> None:
         if self._q.shape[1] != len(position):
             if self._n:
@@ -135,6 +153,20 @@ class JointWindow:
         self._t[self._n] = stamp
         self._q[self._n] = position
         self._n += 1
+
+    def add_batch(self, stamps: np.ndarray, positions: np.ndarray) -> None:
+        """``add`` of states (B,) s, (B, n) rad in arrival order."""
+        if self._n + len(stamps) > self.capacity or self._q.shape[1] != positions.shape[1]:
+            for t, q in zip(stamps, positions):
+                self.add(t, q)
+            return
+        a, b = self._n, self._n + len(stamps)
+        self._t[a:b] = stamps
+        self._q[a:b] = positions
+        self._n = b
+        if stamps[0] < self._last or np.any(np.diff(stamps) < 0):
+            self._sorted = False
+        self._last = max(self._last, float(stamps.max()))
 
     def _sort(self) -> None:
         if not self._sorted:
@@ -208,3 +240,21 @@ class SeqWindow:
             if len(self._order) > self.size:
                 self._seen.discard(self._order.popleft())
         return None
+
+    def check_batch(self, seqs: np.ndarray, stamps: np.ndarray) -> bool:
+        """``check`` of many messages in order, when all are new: ``True`` (remembered), else ``False`` with
+        nothing changed (the caller checks each, for its reason). The common case: seqs rising past the max."""
+        seq_list, stamp_list = seqs.tolist(), stamps.tolist()
+        if seq_list[0] <= self._max or any(b <= a for a, b in zip(seq_list, seq_list[1:])):
+            return False
+        idents = list(zip(seq_list, stamp_list))
+        if not self._seen.isdisjoint(idents):
+            return False
+        self._max = seq_list[-1]
+        self._newest = max(self._newest, max(stamp_list))
+        self._seen.update(idents)
+        if self.size is not None:
+            self._order.extend(idents)
+            while len(self._order) > self.size:
+                self._seen.discard(self._order.popleft())
+        return True

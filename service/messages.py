@@ -311,6 +311,12 @@ def _load(payload: bytes | str | dict) -> dict:
         raise MessageError("wrong_type", f"payload must be JSON bytes, str or dict, got {type(payload).__name__}")
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError("too_large", f"payload is {len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    try:  # orjson first (a 30-point line frame ~10x faster); the standard decoder says what is wrong
+        obj = orjson.loads(payload)
+        if type(obj) is dict:
+            return obj
+    except orjson.JSONDecodeError:  # NaN, Infinity, integers past 64 bits, bad UTF-8 or syntax
+        pass
     try:
         text = bytes(payload).decode("utf-8")
     except UnicodeDecodeError as e:
@@ -534,6 +540,36 @@ def _joint_state_fast(payload: bytes) -> JointState | None:
         position.flags.writeable = False
         return JointState(stamp, seq, position)
     return None
+
+
+def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Many plainly valid, unnamed joint states at once: ``(stamps (B,) s, seqs (B,) int64, positions (B, n))``.
+
+    ``None`` when any one of them is not plainly valid: the caller then parses each (``parse``), with its
+    precise error. Whatever this accepts, ``parse`` accepts with the same values (it is only stricter): at
+    5x real time a joint state one at a time cost the live service's worker ~60 us, most of its time.
+    """
+    if not payloads or any(len(p) > MAX_PAYLOAD_BYTES for p in payloads):
+        return None
+    blob = b"[" + b",".join(payloads) + b"]"
+    # Booleans would pass as 1.0 / 0.0 and numeric strings as numbers below: no "true", no "false", and no
+    # quote but those of the three keys (no string value, no name, no other field).
+    if b"true" in blob or b"false" in blob or blob.count(b'"') != 6 * len(payloads):
+        return None
+    try:
+        objs = orjson.loads(blob)
+        if len(objs) != len(payloads):
+            return None  # a payload that was not one object ("1, 2" joins as two)
+        stamps = np.array([o["stamp"] for o in objs], dtype=float)
+        seqs = np.array([o["seq"] for o in objs])
+        positions = np.array([o["position"] for o in objs], dtype=float)
+    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # ragged, nested, not objects
+        return None
+    if seqs.dtype != np.int64 or stamps.ndim != 1 or positions.ndim != 2 or not 0 < positions.shape[1] <= MAX_JOINTS:
+        return None
+    if not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0 or not np.all(np.isfinite(positions)):
+        return None  # NaN (a null) fails both comparisons
+    return stamps, seqs, positions
 
 
 def _parse_joint_state(obj: dict) -> JointState:

@@ -120,6 +120,27 @@ class RobotClock:
         if isinstance(msg, JointState):
             self.stamp, self._refused = float(msg.stamp), None
 
+    def check_joint_batch(self, stamps: np.ndarray, positions: np.ndarray, setup: Setup | None) -> bool:
+        """``check`` of unnamed joint states (B,) s, (B, n) rad, each as if the one before was accepted, all at
+        once: ``True`` when every one passes (then call ``accepted_batch``), ``False`` when any would not (the
+        caller checks each, for its precise error). Changes nothing."""
+        if self._refused is not None:
+            return False  # the reset rule above: rare, one at a time
+        prev = np.concatenate([[stamps[0] if self.stamp is None else self.stamp], stamps[:-1]])
+        if np.any(np.abs(stamps - prev) > STAMP_WINDOW):
+            return False
+        lim = _limits(setup)
+        if lim is None:
+            if positions.min() < -DEFAULT_JOINT_LIMIT or positions.max() > DEFAULT_JOINT_LIMIT:
+                return False
+        elif positions.shape[1] != len(lim[0]) or np.any((positions < lim[0]) | (positions > lim[1])):
+            return False
+        return True
+
+    def accepted_batch(self, stamps: np.ndarray) -> None:
+        """``accepted`` of joint states stamped ``stamps`` (B,) s, in order."""
+        self.stamp, self._refused = float(stamps[-1]), None
+
 
 def joint_limits(setup: Setup | None) -> tuple[np.ndarray, np.ndarray] | None:
     """``(lower, upper)`` (n,) rad from the Setup's optional ``robot.joint_limits`` ([[lo, hi], ...] per joint),

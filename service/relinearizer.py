@@ -85,10 +85,13 @@ def _child(conn: Connection, nice: int = 0) -> None:
 
     def take(body) -> None:
         nonlocal received
-        for topic, payload in body:
-            if estimator.add(topic, payload) and topic == "camera/line":
-                recent.append((received, estimator.lines[-1]))
-            received += 1
+
+        def line_frame(i: int, topic: str, accepted: bool) -> None:
+            if accepted and topic == "camera/line":
+                recent.append((received + i, estimator.lines[-1]))
+
+        estimator.add_all(body, line_frame)
+        received += len(body)
         _bound_joints(estimator)
 
     while True:
@@ -101,8 +104,7 @@ def _child(conn: Connection, nice: int = 0) -> None:
         elif kind == "replay":  # a restarted child: the logs first (not numbered: before the stream)
             for path in body:
                 try:
-                    for rec in read_log(path):
-                        estimator.add(rec.topic, rec.data)
+                    estimator.add_all((rec.topic, rec.data) for rec in read_log(path))
                 except LogError as err:
                     log.warning("rebuilding the batch solver: %s", err)
             _bound_joints(estimator)

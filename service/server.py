@@ -50,7 +50,7 @@ from eyesync.service.joint_buffer import JointWindow, SeqWindow
 from eyesync.service.log import LogError, read_log
 from eyesync.service.log_process import SET_ASIDE_SUFFIX, LogProcess, log_files
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, accept_setup,
-                              check_seq, joint_state_in_robot_order, parse)
+                              check_seq, joint_state_in_robot_order, joint_states_fast, parse)
 from eyesync.service.planning import next_views_advice
 from eyesync.service.plausibility import RobotClock, check_setup
 from eyesync.service.relinearizer import Relinearizer, Solved, trim_heap
@@ -66,6 +66,7 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
+_JOINT_BATCH = 64  # joint states taken from Zenoh's channel and checked together
 _LIVE_RELIN_PERIOD = 0.5  # s: at most this often a second Gauss-Newton pass of the live estimate
 _FORWARD_PERIOD = 0.01  # s between hand-overs of accepted messages to the log and batch processes
 # s between giving freed heap back to the OS (glibc keeps it: the service's RSS swung 290-360 MB with
@@ -341,8 +342,12 @@ class EyesyncService:
                 check_setup(msg)  # service/plausibility.py
                 self.setup = msg
         else:
-            if isinstance(msg, JointState) and self.setup is not None:
-                msg = joint_state_in_robot_order(msg, self.setup.robot)
+            if isinstance(msg, JointState):
+                if self.setup is not None:
+                    msg = joint_state_in_robot_order(msg, self.setup.robot)
+                elif msg.name is None and self._joints.n_joints not in (None, len(msg.position)):
+                    raise MessageError("wrong_length", f"joint_states: position has {len(msg.position)} angles, "
+                                                       f"the joint states before it {self._joints.n_joints}")
             self._clock.check(msg, self.setup)
             check_seq(topic, msg, self._seqs[topic])
             self._clock.accepted(msg)
@@ -574,14 +579,48 @@ class EyesyncService:
             return 0, False
         n, recv = 0, self._joint_samples.try_recv
         try:
-            while (sample := recv()) is not None:
-                self._ingest("joint_states", sample.payload.to_bytes(), time.time_ns())
-                n += 1
-                if self._joints.last_stamp >= until_stamp or (not n % 64 and time.monotonic() >= deadline):
+            while True:
+                batch = []
+                while len(batch) < _JOINT_BATCH and (sample := recv()) is not None:
+                    batch.append(sample.payload.to_bytes())
+                if not batch:
+                    return n, False
+                self._ingest_joint_states(batch, time.time_ns())
+                n += len(batch)
+                if self._joints.last_stamp >= until_stamp or time.monotonic() >= deadline:
                     return n, True
         except zenoh.ZError:  # "channel is empty and closed": the subscriber was undeclared (stop())
             self._joint_samples = None
         return n, False
+
+    def _ingest_joint_states(self, payloads: list[bytes], t_ns: int) -> None:
+        """``_ingest`` of joint states in arrival order, at once when all are plainly valid and new (the
+        common case: ``messages.joint_states_fast``, ``RobotClock.check_joint_batch``,
+        ``SeqWindow.check_batch``), else one at a time (each with its own verdict)."""
+        parsed = None if self._relin.pending_bytes > self.cfg.handover_bytes else joint_states_fast(payloads)
+        if parsed is not None:
+            robot = self.setup.robot if self.setup is not None else None
+            n = robot.n_joints if robot is not None else self._joints.n_joints
+            if (self.setup is not None and robot is None) or n not in (None, parsed[2].shape[1]):
+                parsed = None  # not for this robot (or not as long as those before the Setup): each gets its error
+        if (parsed is None or not self._clock.check_joint_batch(parsed[0], parsed[2], self.setup)
+                or not self._seqs["joint_states"].check_batch(parsed[1], parsed[0])):
+            for p in payloads:
+                try:
+                    self._ingest("joint_states", p, t_ns)
+                except Exception as err:  # noqa: BLE001 - a bug on one must not lose the others taken with it
+                    self._internal_error(err)
+            return
+        stamps, _, positions = parsed
+        self._clock.accepted_batch(stamps)
+        B = len(payloads)
+        self._received["joint_states"] += B
+        self._accepted["joint_states"] += B
+        if self._logp is not None:
+            self._last_log_ns = max(t_ns, self._last_log_ns)
+            self._log_out.extend(("joint_states", p, self._last_log_ns) for p in payloads)
+        self._outbox.extend(("joint_states", p) for p in payloads)
+        self._joints.add_batch(stamps, positions)
 
     def _internal_error(self, err: Exception) -> None:
         """A bug in a pass of the worker: reported, the live estimate restarts from the last batch solve.

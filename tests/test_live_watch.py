@@ -123,13 +123,14 @@ def test_live_estimates_stay_near_the_batch_answer_of_the_same_data(tmp_path):
         report.append((live["stats"]["line_detections"], live["stats"]["live"]["frames_folded_since_batch"], name,
                        round(d[name], 2), round(d_anchor.get(name, 0.0), 2)))
         # Near the batch of the same data wherever the batch answer is stable: the anchor's batch within 3
-        # sigma of it. Where the batch itself jumped (the first pass along the line: up to 180
-        # sigma of X between a batch and the batch of 85 frames more), no linear fold at the anchor follows;
-        # the service must then say it saw the divergence and relinearize early.
+        # sigma of it. Where the batch itself jumped (the first pass along the line: up to 180 sigma of X
+        # between a batch and the batch of 85 frames more, in the later batch's sigmas), a linear fold at the
+        # anchor may not follow: then the service must say it saw the divergence and relinearize.
+        off = [(k, round(v, 2)) for k, v in d.items() if v > REGRESSION_SIGMA]
         if max(d_anchor.values(), default=0.0) <= 3.0:
-            far += [(k, round(v, 2)) for k, v in d.items() if v > REGRESSION_SIGMA]
-        else:
-            unstable.append(round(max(d_anchor.values()), 2))
+            far += off
+        elif off:
+            unstable.append((round(max(d_anchor.values()), 2), off))
     print("live vs batch of the same data (lines, folded since its batch, worst variable, its sigmas from the "
           "batch of the same data, and the anchor batch's):", report, "worst", round(worst, 2), "anchor batches",
           round(worst_anchor, 2))
@@ -138,6 +139,6 @@ def test_live_estimates_stay_near_the_batch_answer_of_the_same_data(tmp_path):
     assert set(div) >= {"sigma", "max_sigma", "early_relinearizations", "late_relinearizations", "relinearized_after_divergence",
                         "threshold_sigma"}
     assert not far, (far, report)
-    if unstable:
+    if unstable:  # the live fold did not follow a jump of the batch answer
         # Early (the duty cycle gave way) only when solves are slow; either way a batch answer follows it.
         assert div["max_sigma"] > div["threshold_sigma"] and div["relinearized_after_divergence"] >= 1, (div, unstable)
