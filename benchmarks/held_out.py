@@ -41,8 +41,9 @@ def messages(setup: dict, views: list[dict]) -> list[tuple[str, dict]]:
     return out
 
 
-def solve(setup: dict, views: list[dict], kinematics: str) -> dict:
-    est = Estimator(EstimatorConfig(kinematics=kinematics))
+def solve(setup: dict, views: list[dict], kinematics: str, config: dict | None = None) -> dict:
+    """The Estimate of static views; ``config``: more ``EstimatorConfig`` fields."""
+    est = Estimator(EstimatorConfig(kinematics=kinematics, **(config or {})))
     for topic, msg in messages(setup, views):
         if not est.add(topic, msg):
             raise RuntimeError(f"rejected {topic}: {est.rejections.as_dict()}")
@@ -151,6 +152,48 @@ def cross_validate(setup: dict, views: list[dict], n_folds: int, seed: int, extr
         rows[m] = {"heldout_rms_px": float(np.sqrt(np.mean(np.concatenate(sq[m])))), "per_fold_rms_px": per_fold[m],
                    "X_t_mean_mm": t.mean(axis=0).tolist(), "X_t_fold_spread_mm": float(np.sqrt(np.sum(t.std(axis=0) ** 2)))}
     return {"views": len(views), "folds": n_folds, "seed": seed, "methods": rows, "auto_choice_per_fold": chosen}
+
+
+def x_translation_mm(estimate: dict) -> np.ndarray:
+    return np.array(estimate["T_flange_camera"])[:3, 3] * 1e3
+
+
+def jackknife_x_spread(setup: dict, views: list[dict], kinematics: str, config: dict | None = None,
+                       log=print) -> dict:
+    """Leave-one-view-out jackknife of X's translation: ``sqrt((n-1)/n sum |t_(i) - mean|^2)`` (mm).
+
+    The jackknife's standard error of the all-views X, and one number per method: a K-fold spread
+    depends on how the views fall into folds (``fold_spread_over_partitions``). Also the
+    leave-one-view-out RMS (px) of the held-out views' corners.
+    """
+    t = []
+    sq = []
+    for i in range(len(views)):
+        est = solve(setup, [v for j, v in enumerate(views) if j != i], kinematics, config)
+        t.append(x_translation_mm(est))
+        sq.append(np.sum((predict(est, setup, views[i]) - np.asarray(views[i]["corners"])) ** 2, axis=1))
+    t, n = np.array(t), len(views)
+    sd = np.sqrt((n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0))
+    log(f"jackknife {kinematics}: X sd {np.round(sd, 2)} mm")
+    return {"X_t_jackknife_sd_mm": sd.tolist(), "X_t_jackknife_rss_mm": float(np.linalg.norm(sd)),
+            "loo_rms_px": float(np.sqrt(np.mean(np.concatenate(sq))))}
+
+
+def fold_spread_over_partitions(setup: dict, views: list[dict], n_folds: int, seeds, kinematics: str,
+                                config: dict | None = None) -> dict:
+    """The K-fold held-out RMS (px) and X fold spread (mm) for several random partitions of the views."""
+    rms, spread = [], []
+    for seed in seeds:
+        sq, t = [], []
+        for test in folds(len(views), n_folds, seed):
+            held = set(test.tolist())
+            est = solve(setup, [v for i, v in enumerate(views) if i not in held], kinematics, config)
+            sq += [np.sum((predict(est, setup, views[i]) - np.asarray(views[i]["corners"])) ** 2, axis=1) for i in test]
+            t.append(x_translation_mm(est))
+        rms.append(float(np.sqrt(np.mean(np.concatenate(sq)))))
+        spread.append(float(np.sqrt(np.sum(np.array(t).std(axis=0) ** 2))))
+    return {"seeds": list(seeds), "heldout_rms_px": rms, "X_t_fold_spread_mm": spread,
+            "mean_heldout_rms_px": float(np.mean(rms)), "mean_X_t_fold_spread_mm": float(np.mean(spread))}
 
 
 def print_table(result: dict) -> None:

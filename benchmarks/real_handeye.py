@@ -9,9 +9,12 @@ exactly as a client of the contract would — and report the RMS pixel error aga
 Compared: eyesync with each kinematic model ("auto", the default; "fixed" is a DH-fixed joint reprojection
 fit of X and the board pose; "offsets"; "dh"), and OpenCV's five hand-eye methods on PnP board poses (the
 board pose in the base then averaged over the training views). Also the fold-to-fold spread of X's
-translation, a measure of how repeatable each answer is.
+translation, a measure of how repeatable each answer is. That spread is one draw of how 45 views fall
+into 5 folds; for eyesync's "auto" and "fixed" the leave-one-view-out jackknife of X (one number, no
+partition) and, with ``--partitions N``, the fold spread over N partitions (seeds 0..N-1) put it beside
+its scatter.
 
-    python benchmarks/real_handeye.py [--folds 5] [--seed 0]
+    python benchmarks/real_handeye.py [--folds 5] [--seed 0] [--partitions 8] [--no-jackknife]
 
 writes ``benchmarks/results/real_handeye.json`` and prints a table.
 """
@@ -34,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
-from held_out import cross_validate, print_table  # noqa: E402
+from held_out import cross_validate, fold_spread_over_partitions, jackknife_x_spread, print_table  # noqa: E402
 from provenance import git_describe, run_meta  # noqa: E402
 
 DATA = REPO.parent / "shared" / "real" / "jaka_zu7_charuco"
@@ -74,9 +77,28 @@ def load_views(data: Path = DATA) -> tuple[dict, list[dict]]:
     return setup, views
 
 
-def run(n_folds: int = 5, seed: int = 0, data: Path = DATA) -> dict:
+SPREAD_MODELS = ("auto", "fixed")  # the criterion compares these two's X spreads
+
+
+def run(n_folds: int = 5, seed: int = 0, data: Path = DATA, jackknife: bool = True, partitions: int = 0) -> dict:
     setup, views = load_views(data)
-    return cross_validate(setup, views, n_folds, seed)
+    result = cross_validate(setup, views, n_folds, seed)
+    if jackknife:
+        result["jackknife"] = {m: jackknife_x_spread(setup, views, m) for m in SPREAD_MODELS}
+    if partitions:
+        result["partitions"] = {m: fold_spread_over_partitions(setup, views, n_folds, range(partitions), m)
+                                for m in SPREAD_MODELS}
+    return result
+
+
+def print_spreads(result: dict) -> None:
+    for m, r in result.get("jackknife", {}).items():
+        print(f"eyesync {m:7s} jackknife X sd {r['X_t_jackknife_rss_mm']:.2f} mm "
+              f"({', '.join(f'{v:.2f}' for v in r['X_t_jackknife_sd_mm'])}), leave-one-view-out {r['loo_rms_px']:.3f} px")
+    for m, r in result.get("partitions", {}).items():
+        print(f"eyesync {m:7s} over {len(r['seeds'])} partitions: held-out {r['mean_heldout_rms_px']:.3f} px "
+              f"(max {max(r['heldout_rms_px']):.3f}), X fold spread {r['mean_X_t_fold_spread_mm']:.2f} mm "
+              f"({min(r['X_t_fold_spread_mm']):.2f}-{max(r['X_t_fold_spread_mm']):.2f})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,14 +106,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--partitions", type=int, default=0, help="also the fold spread over this many partitions")
+    ap.add_argument("--no-jackknife", action="store_true", help="skip the leave-one-view-out jackknife of X")
     ap.add_argument("--json", type=Path, default=REPO / "benchmarks" / "results" / "real_handeye.json")
     args = ap.parse_args(argv)
     if not (args.data / "derived" / "views.csv").exists():
         print(f"real_handeye: no JAKA data at {args.data}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    result = run(args.folds, args.seed, args.data)
+    result = run(args.folds, args.seed, args.data, jackknife=not args.no_jackknife, partitions=args.partitions)
     print_table(result)
+    print_spreads(result)
     result["meta"] = run_meta("real_handeye.py", argv if argv is not None else sys.argv[1:], git_describe(),
                               round(time.perf_counter() - t0, 1))
     args.json.parent.mkdir(parents=True, exist_ok=True)
