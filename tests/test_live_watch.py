@@ -99,6 +99,9 @@ def test_live_estimates_stay_near_the_batch_answer_of_the_same_data(tmp_path):
         n_lines = sum(1 for r in records if r[0] == "camera/line")
         assert wait_for(lambda: service.status()["accepted"]["camera/line"] == n_lines and service._queue.empty())
         time.sleep(1.0)
+        div = service.status()["live_divergence"]
+        if div["max_sigma"] > div["threshold_sigma"]:  # a batch answer follows a divergence, also one seen last
+            wait_for(lambda: service.status()["live_divergence"]["relinearized_after_divergence"] >= 1, timeout=30)
         status = service.status()
     logged = [r for p in sorted(tmp_path.glob(f"{ROBOT}-*.mcap")) for r in read_log(p)]
     assert len(logged) == len(records)
