@@ -9,6 +9,8 @@ import os
 import platform
 import shlex
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,6 +64,17 @@ def run_meta(script: str, argv: list[str], git: str, runtime_s: float, **extra) 
             "machine": machine(), "nproc": nproc(),
             "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
             "git": git, "runtime_s": runtime_s, **extra}
+
+
+def finish(result: dict, script: str, argv: list[str] | None, t0: float, json_path: Path) -> int:
+    """Add the run's ``meta`` (``run_meta``; ``t0``: ``time.perf_counter()`` at its start) to ``result``, write
+    it as JSON to ``json_path`` (folders made as needed) and say so; 0, the script's exit status."""
+    result["meta"] = run_meta(script, argv if argv is not None else sys.argv[1:], git_describe(),
+                              round(time.perf_counter() - t0, 1))
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {json_path}")
+    return 0
 
 
 def write_results(result: dict, report: str, json_path: Path, markdown_path: Path) -> None:

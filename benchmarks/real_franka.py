@@ -35,7 +35,7 @@ for p in (REPO, REPO / "benchmarks"):
         sys.path.insert(0, str(p))
 
 from held_out import cross_validate, print_table, solve, with_mean_board_pose  # noqa: E402
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import finish  # noqa: E402
 
 REAL = REPO.parent / "shared" / "real"
 DATA = REAL / "franka_panda_charuco"
@@ -95,12 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args.folds, args.seed)
     print_table(result)
     print("DH vs URDF, all views:", result["dh_vs_urdf_all_views"])
-    result["meta"] = run_meta("real_franka.py", argv if argv is not None else sys.argv[1:], git_describe(),
-                              round(time.perf_counter() - t0, 1))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.json}")
-    return 0
+    return finish(result, "real_franka.py", argv, t0, args.json)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
 from held_out import cross_validate, fold_spread_over_partitions, jackknife_x_spread, print_table  # noqa: E402
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import finish  # noqa: E402
 
 DATA = REPO.parent / "shared" / "real" / "jaka_zu7_charuco"
 
@@ -117,12 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args.folds, args.seed, args.data, jackknife=not args.no_jackknife, partitions=args.partitions)
     print_table(result)
     print_spreads(result)
-    result["meta"] = run_meta("real_handeye.py", argv if argv is not None else sys.argv[1:], git_describe(),
-                              round(time.perf_counter() - t0, 1))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.json}")
-    return 0
+    return finish(result, "real_handeye.py", argv, t0, args.json)
 
 
 if __name__ == "__main__":

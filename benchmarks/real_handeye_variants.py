@@ -15,7 +15,6 @@ writes ``benchmarks/results/real_handeye_variants.json`` and prints a table.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -28,7 +27,7 @@ if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
 from held_out import fold_spread_over_partitions, jackknife_x_spread  # noqa: E402
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import finish  # noqa: E402
 from real_handeye import DATA, load_views  # noqa: E402
 
 
@@ -74,13 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:40s} {parts['heldout_rms_px'][0]:9.3f} {parts['X_t_fold_spread_mm'][0]:7.2f} | "
               f"{parts['mean_heldout_rms_px']:7.3f} {parts['mean_X_t_fold_spread_mm']:7.2f} | "
               f"{jk['X_t_jackknife_rss_mm']:9.2f} {jk['loo_rms_px']:7.3f}", flush=True)
-    result = {"views": len(views), "folds": args.folds, "variants": rows,
-              "meta": run_meta("real_handeye_variants.py", argv if argv is not None else sys.argv[1:], git_describe(),
-                               round(time.perf_counter() - t0, 1))}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.json}")
-    return 0
+    result = {"views": len(views), "folds": args.folds, "variants": rows}
+    return finish(result, "real_handeye_variants.py", argv, t0, args.json)
 
 
 if __name__ == "__main__":

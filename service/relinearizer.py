@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import gc
 import logging
 import os
 import pickle
@@ -77,6 +78,8 @@ def _child(conn: Connection, nice: int = 0) -> None:
         os.nice(nice)
     kind, config = conn.recv()
     load_cached()  # the kernels' machine code now, not inside the first solve (at 5x: 4.3 s instead of 0.6)
+    gc.collect()
+    gc.freeze()  # the imports' objects out of every full collection (server.py: _load_kernels_and_freeze)
     estimator = Estimator(config)
     received = 0
     # Line frames the next answer may have to fold in live, with their index in the stream (bounded: while

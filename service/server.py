@@ -26,6 +26,7 @@ gives the last Estimate (equal to ``eyesync solve`` of the logs), the log is clo
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import os
@@ -235,8 +236,11 @@ class EyesyncService:
 
     def _start(self) -> "EyesyncService":
         # The compiled kernels' cached code loads beside the start (~1 s of CPU once a process): inside the
-        # first live update it made that update 1.1 s.
-        threading.Thread(target=load_cached, name="eyesync-kernels", daemon=True).start()
+        # first live update it made that update 1.1 s. What the imports made is frozen first (it can take the
+        # kernel thread seconds to get its share of the GIL once messages flow).
+        gc.collect()
+        gc.freeze()
+        threading.Thread(target=_load_kernels_and_freeze, name="eyesync-kernels", daemon=True).start()
         # The session first: a second service of this robot is refused before it touches the log folder.
         self._session = open_session(self.cfg.zenoh)
         if not self.cfg.allow_second:
@@ -948,6 +952,15 @@ class _Recent:
 
     def values(self) -> np.ndarray:
         return self._x if self._full else self._x[:self._i]
+
+
+def _load_kernels_and_freeze() -> None:
+    """``load_cached``, then ``gc.freeze()``: what the imports and numba made (hundreds of thousands of
+    objects, none of them garbage) is no longer scanned by each full collection, which had held the GIL
+    for 80-200 ms (the worker's frames then came up to 200 ms late at 5x real time)."""
+    load_cached()
+    gc.collect()
+    gc.freeze()
 
 
 def _dumps(obj: dict) -> bytes:
