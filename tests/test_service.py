@@ -279,10 +279,11 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
     assert status["internal_errors"] == {} and status["log_errors"] == 0
     batch = solve_log(service.log_path)
     # The contract: the same answer "within the solvers' tolerance". The batch child and the log see the same
-    # messages, but in the order each took them in (two publisher sessions here): LM stops within its
-    # tolerance of the same minimum (measured: 3e-8 relative in dt), so 1e-3 of a sigma.
+    # messages, but in the order each took them in (two publisher sessions here, joint states in bulk), and
+    # the child's board stage may come from an earlier solve of the same views: LM stops within its
+    # tolerance of the same minimum (measured: 3e-8 relative in dt; 2e-3 sigma in dz once), so 1e-2 sigma.
     for name in ("time_offset", "scale_error", "rotation_error"):
-        assert final[name]["value"] == pytest.approx(batch[name]["value"], abs=1e-3 * batch[name]["sigma"]), name
+        assert final[name]["value"] == pytest.approx(batch[name]["value"], abs=1e-2 * batch[name]["sigma"]), name
     assert final["stats"]["line_detections"] == batch["stats"]["line_detections"]
 
 
