@@ -24,7 +24,7 @@ from eyesync.service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY
                            ProblemSpec, build_board_problem, flange_key)
 from eyesync.service.joint_buffer import JointBuffer, SeqWindow
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
-                              accept_setup, check_seq, joint_state_in_robot_order, joint_states_fast, parse)
+                              accept_setup, check_seq, joint_state_in_robot_order, parse)
 from eyesync.service.dense_solver import consider_covariance, levenberg_marquardt_dense
 from eyesync.service.incremental import LineAnchor
 from eyesync.service.line_summary import LineSummary, summarize_images
@@ -33,7 +33,7 @@ from eyesync.service.line_system import LineState, LineSystem
 from eyesync.service.kinematic_model import copy_values, fit_board
 from eyesync.service.messages import FlangePose, TargetPose
 from eyesync.service.pose_inputs import PoseInputConfig, PoseInputs, solve_pose_inputs
-from eyesync.service.plausibility import RobotClock, check_message, check_setup
+from eyesync.service.plausibility import RobotClock, accept_joint_batch, check_message, check_setup
 
 log = logging.getLogger(__name__)
 
@@ -139,14 +139,13 @@ class Estimator:
 
     def add_joint_states(self, payloads: list[bytes]) -> int:
         """``add`` of many joint states in order (the log's and the live stream's bulk): at once when all are
-        plainly valid and new (``messages.joint_states_fast``), else one at a time. Returns how many were kept."""
-        parsed = joint_states_fast(payloads) if self.setup is not None and self.setup.robot is not None else None
-        if (parsed is None or parsed[2].shape[1] != self.setup.robot.n_joints
-                or not self._clock.check_joint_batch(parsed[0], parsed[2], self.setup)
-                or not self.joints.seen.check_batch(parsed[1], parsed[0])):
+        plainly valid and new (``plausibility.accept_joint_batch``), else one at a time. Returns how many were kept."""
+        parsed = None
+        if self.setup is not None and self.setup.robot is not None:  # before it they wait for it one at a time
+            parsed = accept_joint_batch(payloads, self.setup, self.setup.robot.n_joints, self._clock, self.joints.seen)
+        if parsed is None:
             return sum(self.add("joint_states", p) for p in payloads)
         stamps, seqs, positions = parsed
-        self._clock.accepted_batch(stamps)
         self.joints.add_batch(stamps, seqs, positions)
         self._newest_joint = max(self._newest_joint, float(stamps.max()))
         return len(payloads)

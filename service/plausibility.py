@@ -25,7 +25,7 @@ import weakref
 import numpy as np
 
 from eyesync.service.messages import (FlangePose, JointState, LineDetection, MessageError, Setup, TargetDetection,
-                              TargetPose)
+                              TargetPose, joint_states_fast)
 
 DEFAULT_JOINT_LIMIT = 4 * math.pi  # rad: |q| beyond two turns either way, when the Setup gives no limits
 PIXEL_MARGIN = 0.5  # of the image size: pixels farther outside the image are refused (rectified or undistorted
@@ -140,6 +140,20 @@ class RobotClock:
     def accepted_batch(self, stamps: np.ndarray) -> None:
         """``accepted`` of joint states stamped ``stamps`` (B,) s, in order."""
         self.stamp, self._refused = float(stamps[-1]), None
+
+
+def accept_joint_batch(payloads: list[bytes], setup: Setup | None, n_joints: int | None, clock: RobotClock,
+                       seen) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Parse, check and take unnamed joint states in order, all at once: ``(stamps, seqs, positions)`` when
+    every one is plainly valid (``messages.joint_states_fast``), ``n_joints`` long (None: any), plausible
+    (``clock.check_joint_batch``) and new (``seen``, a ``SeqWindow``: ``check_batch``); then the clock and
+    ``seen`` have taken them. ``None`` changes nothing: the caller checks each, for its own verdict."""
+    parsed = joint_states_fast(payloads)
+    if (parsed is None or n_joints not in (None, parsed[2].shape[1])
+            or not clock.check_joint_batch(parsed[0], parsed[2], setup) or not seen.check_batch(parsed[1], parsed[0])):
+        return None
+    clock.accepted_batch(parsed[0])
+    return parsed
 
 
 def joint_limits(setup: Setup | None) -> tuple[np.ndarray, np.ndarray] | None:

@@ -67,6 +67,14 @@ def trim_heap() -> None:
         pass
 
 
+def freeze_heap() -> None:
+    """``gc.freeze()`` after a full collection: what exists now (the imports' and numba's hundreds of
+    thousands of objects, none of them garbage) is no longer scanned by each full collection, which had
+    held the GIL 70-200 ms (the live worker's frames then came up to 200 ms late at 5x real time)."""
+    gc.collect()
+    gc.freeze()
+
+
 # s the solver process spends folding frames into a new answer before sending it (at 5x real time ~200-400
 # frames come during a solve, 30-80 ms of folding).
 REFOLD_BUDGET_S = 0.15
@@ -78,8 +86,7 @@ def _child(conn: Connection, nice: int = 0) -> None:
         os.nice(nice)
     kind, config = conn.recv()
     load_cached()  # the kernels' machine code now, not inside the first solve (at 5x: 4.3 s instead of 0.6)
-    gc.collect()
-    gc.freeze()  # the imports' objects out of every full collection (server.py: _load_kernels_and_freeze)
+    freeze_heap()
     estimator = Estimator(config)
     received = 0
     # Line frames the next answer may have to fold in live, with their index in the stream (bounded: while

@@ -26,7 +26,6 @@ gives the last Estimate (equal to ``eyesync solve`` of the logs), the log is clo
 from __future__ import annotations
 
 import dataclasses
-import gc
 import json
 import logging
 import os
@@ -51,10 +50,10 @@ from eyesync.service.joint_buffer import JointWindow, SeqWindow
 from eyesync.service.log import LogError, read_log
 from eyesync.service.log_process import SET_ASIDE_SUFFIX, LogProcess, log_files
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, accept_setup,
-                              check_seq, joint_state_in_robot_order, joint_states_fast, parse)
+                              check_seq, joint_state_in_robot_order, parse)
 from eyesync.service.planning import next_views_advice
-from eyesync.service.plausibility import RobotClock, check_setup
-from eyesync.service.relinearizer import Relinearizer, Solved, trim_heap
+from eyesync.service.plausibility import RobotClock, accept_joint_batch, check_setup
+from eyesync.service.relinearizer import Relinearizer, Solved, freeze_heap, trim_heap
 from eyesync.service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key, open_session
 
 log = logging.getLogger(__name__)
@@ -238,8 +237,7 @@ class EyesyncService:
         # The compiled kernels' cached code loads beside the start (~1 s of CPU once a process): inside the
         # first live update it made that update 1.1 s. What the imports made is frozen first (it can take the
         # kernel thread seconds to get its share of the GIL once messages flow).
-        gc.collect()
-        gc.freeze()
+        freeze_heap()
         threading.Thread(target=_load_kernels_and_freeze, name="eyesync-kernels", daemon=True).start()
         # The session first: a second service of this robot is refused before it touches the log folder.
         self._session = open_session(self.cfg.zenoh)
@@ -599,16 +597,14 @@ class EyesyncService:
 
     def _ingest_joint_states(self, payloads: list[bytes], t_ns: int) -> None:
         """``_ingest`` of joint states in arrival order, at once when all are plainly valid and new (the
-        common case: ``messages.joint_states_fast``, ``RobotClock.check_joint_batch``,
-        ``SeqWindow.check_batch``), else one at a time (each with its own verdict)."""
-        parsed = None if self._relin.pending_bytes > self.cfg.handover_bytes else joint_states_fast(payloads)
-        if parsed is not None:
-            robot = self.setup.robot if self.setup is not None else None
+        common case: ``plausibility.accept_joint_batch``), else one at a time (each with its own verdict)."""
+        robot = self.setup.robot if self.setup is not None else None
+        parsed = None
+        if self._relin.pending_bytes <= self.cfg.handover_bytes and (self.setup is None or robot is not None):
+            # before the Setup: as long as the joint states before them
             n = robot.n_joints if robot is not None else self._joints.n_joints
-            if (self.setup is not None and robot is None) or n not in (None, parsed[2].shape[1]):
-                parsed = None  # not for this robot (or not as long as those before the Setup): each gets its error
-        if (parsed is None or not self._clock.check_joint_batch(parsed[0], parsed[2], self.setup)
-                or not self._seqs["joint_states"].check_batch(parsed[1], parsed[0])):
+            parsed = accept_joint_batch(payloads, self.setup, n, self._clock, self._seqs["joint_states"])
+        if parsed is None:
             for p in payloads:
                 try:
                     self._ingest("joint_states", p, t_ns)
@@ -616,7 +612,6 @@ class EyesyncService:
                     self._internal_error(err)
             return
         stamps, _, positions = parsed
-        self._clock.accepted_batch(stamps)
         B = len(payloads)
         self._received["joint_states"] += B
         self._accepted["joint_states"] += B
@@ -955,12 +950,9 @@ class _Recent:
 
 
 def _load_kernels_and_freeze() -> None:
-    """``load_cached``, then ``gc.freeze()``: what the imports and numba made (hundreds of thousands of
-    objects, none of them garbage) is no longer scanned by each full collection, which had held the GIL
-    for 80-200 ms (the worker's frames then came up to 200 ms late at 5x real time)."""
+    """``load_cached``, then ``freeze_heap`` of what numba made loading them."""
     load_cached()
-    gc.collect()
-    gc.freeze()
+    freeze_heap()
 
 
 def _dumps(obj: dict) -> bytes:
