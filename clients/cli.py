@@ -46,9 +46,17 @@ def _cmd_solve(args) -> int:
         raise EyesyncError(f"cannot write to the output folder {out}")
     from eyesync.service.estimator import EstimatorConfig
 
-    results = solve_logs(args.logs, str(out), jobs=args.jobs, progress=None if args.quiet else sys.stderr,
-                         config=EstimatorConfig(kinematics=args.kinematics), bag=_bag_options(args),
-                         log_estimates=args.log_estimates)
+    config = EstimatorConfig(kinematics=args.kinematics)
+    if args.join is not None:
+        from eyesync.service.batch import solve_joined
+
+        if Path(args.join).name != args.join or args.join in ("", ".", ".."):
+            raise EyesyncError(f"--join {args.join!r}: a file name for the Estimate, not a path")
+        results = [solve_joined(args.logs, str(out), args.join, config, progress=None if args.quiet else sys.stderr,
+                                log_estimates=args.log_estimates)]
+    else:
+        results = solve_logs(args.logs, str(out), jobs=args.jobs, progress=None if args.quiet else sys.stderr,
+                             config=config, bag=_bag_options(args), log_estimates=args.log_estimates)
     failed = [r for r in results if r.error is not None]
     if args.quiet:  # else the progress line of each failed log said why already
         for r in failed:
@@ -482,6 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--jobs", type=_positive_int, default=None, help="parallel processes (default: one per core)")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.add_argument("--join", metavar="NAME", help="solve the logs as one run (the files one service wrote, e.g. "
+                   "LOGDIR/r1-*.mcap): their messages merged in log-time order, one Estimate OUTDIR/NAME.json")
     s.add_argument("--log-estimates", action="store_true", help="also OUTDIR/<log stem>.estimates.mcap for "
                    "Foxglove: the Estimate over every tenth of the log and its camera frame (docs/exports.md)")
     _add_kinematics_arg(s)

@@ -1,5 +1,9 @@
 """The contract's batch command: solve each log on its own, in parallel, one Estimate file each.
 
+``solve_joined`` solves several logs as one run instead (the files a service wrote: it starts a new
+file every ``rotate_seconds`` and after its log child died, and its estimate is of all of them): their
+messages merged in log-time order into one Estimator, one Estimate.
+
 One log's failure never stops the others: a known error (EyesyncError), an internal one (any other
 exception) or a solver process that died each give that log a one-line reason, and every other log
 still gets its Estimate.
@@ -11,6 +15,7 @@ of the log (every tenth of its duration), so dt, dz, da and X can be plotted con
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import os
@@ -51,10 +56,25 @@ def estimator_from_log(path: str | Path, config: EstimatorConfig | None = None,
     return est
 
 
-def solve_log(path: str | Path, config: EstimatorConfig | None = None,
-              on_problem: Callable[[str], None] | None = None, bag=None) -> dict:
-    """The final Estimate of one log or ROS 2 bag (raises EyesyncError, naming it, when it cannot be used)."""
-    est = estimator_from_log(path, config, on_problem, bag)
+def estimator_from_logs(paths: list[str | Path], config: EstimatorConfig | None = None,
+                        on_problem: Callable[[str, str], None] | None = None) -> Estimator:
+    """One Estimator fed the messages of several logs of one run, merged in log-time order.
+
+    The order is the one the service took them in (log times are its worker's), whatever the order of
+    ``paths``; a message that is in two files (re-sent to a restarted log child) is a duplicate and
+    counted as one. ``on_problem(path, reason)`` gets each unreadable part (skipped, as in one log).
+    """
+    est = Estimator(config)
+    streams = []
+    for p in paths:
+        report = (lambda why, p=str(p): on_problem(p, why)) if on_problem is not None else None
+        streams.append(read_log(p, on_problem=report))  # raises LogError at once for an unreadable file
+    est.add_all((rec.topic, rec.data) for rec in heapq.merge(*streams, key=lambda rec: rec.log_time_ns))
+    return est
+
+
+def _checked_solve(est: Estimator, path: str | Path) -> dict:
+    """``est.solve()``, with the reason named after ``path`` when the data cannot give an Estimate."""
     if est.setup is None:
         refused = [(kind[len("setup/"):], why) for kind, why in est.rejections.as_dict()["examples"].items()
                    if kind.startswith("setup/")]
@@ -64,6 +84,12 @@ def solve_log(path: str | Path, config: EstimatorConfig | None = None,
     if not est.targets and not est.lines and not est.poses.targets:
         raise EyesyncError(f"{path}: no valid camera detections in the log")
     return est.solve()
+
+
+def solve_log(path: str | Path, config: EstimatorConfig | None = None,
+              on_problem: Callable[[str], None] | None = None, bag=None) -> dict:
+    """The final Estimate of one log or ROS 2 bag (raises EyesyncError, naming it, when it cannot be used)."""
+    return _checked_solve(estimator_from_log(path, config, on_problem, bag), path)
 
 
 @dataclass
@@ -105,6 +131,17 @@ def estimates_over_time(path: str | Path, final: dict, config: EstimatorConfig |
     from eyesync.service.rosbag_input import is_rosbag
 
     records = [] if is_rosbag(path) else list(read_log(path, on_problem=lambda why: None))  # reported already
+    return _estimates_over_records(records, final, config, steps, str(path))
+
+
+def _merged_records(paths: list[str | Path]) -> list:
+    """The records of ``paths`` merged in log-time order (unreadable parts skipped: reported already)."""
+    return list(heapq.merge(*(read_log(p, on_problem=lambda why: None) for p in paths),
+                            key=lambda rec: rec.log_time_ns))
+
+
+def _estimates_over_records(records: list, final: dict, config: EstimatorConfig | None, steps: int,
+                            label: str) -> list[tuple[int, dict]]:
     if not records:
         return [(max(int(round(float(final.get("stamp", 0.0)) * 1e9)), 0), final)]
     t_first, t_last = records[0].log_time_ns, records[-1].log_time_ns
@@ -119,7 +156,7 @@ def estimates_over_time(path: str | Path, final: dict, config: EstimatorConfig |
         try:
             out.append((until, est.solve()))
         except Exception:  # noqa: BLE001 - too little data yet for this cut: no point in the plot, not a failure
-            log.debug("%s: no solve of the first %d/%d", path, k, steps, exc_info=True)
+            log.debug("%s: no solve of the first %d/%d", label, k, steps, exc_info=True)
     return out + [(t_last, final)]
 
 
@@ -235,3 +272,56 @@ def solve_logs(paths: list[str], out_dir: str, jobs: int | None = None, config: 
     else:
         _solve_in_processes(todo, out_dir, jobs, config, report, bag, log_estimates)
     return results
+
+
+def solve_joined(paths: list[str], out_dir: str, name: str, config: EstimatorConfig | None = None,
+                 progress: TextIO | None = sys.stderr, log_estimates: bool = False) -> LogResult:
+    """Solve the logs of one run together into ``out_dir/<name>.json`` (``estimator_from_logs``).
+
+    For the files a service wrote into its log folder: its estimate is of all of them (it replays them on
+    restart), and so is this one. ROS 2 bags are refused (solve each on its own). A failure is returned,
+    not raised, as ``solve_logs`` does; ``progress`` gets one line for it and one per skipped part.
+    """
+    from eyesync.service.rosbag_input import is_rosbag
+
+    t0 = time.perf_counter()
+    paths = [p for p in paths if not Path(p).name.endswith(ESTIMATES_SUFFIX)]  # written by --log-estimates
+    label = f"the {len(paths)} logs joined"
+    out = Path(out_dir) / f"{name}.json"
+    warnings: list[str] = []
+    writing = out
+    try:
+        if not paths:
+            raise EyesyncError("nothing to solve: no logs given to join")
+        bags = [p for p in paths if is_rosbag(p)]
+        if bags:
+            raise EyesyncError(f"{bags[0]}: a ROS 2 bag cannot be joined with other logs (solve it on its own)")
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        est = estimator_from_logs(paths, config, on_problem=lambda p, why: warnings.append(f"{p}: {why}"))
+        estimate = _checked_solve(est, label)
+        del est
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(estimate, indent=1))
+        tmp.replace(out)
+        if log_estimates:
+            writing = out.with_name(name + ESTIMATES_SUFFIX)
+            write_estimates_log(writing, _estimates_over_records(_merged_records(paths), estimate, config,
+                                                                 PREFIX_STEPS, label))
+        result = LogResult(label, str(out), None, time.perf_counter() - t0, warnings)
+    except EyesyncError as err:
+        result = LogResult(label, None, str(err), time.perf_counter() - t0, warnings)
+    except OSError as err:
+        result = LogResult(label, None, f"{label}: cannot write {writing}: {err.strerror or err}",
+                           time.perf_counter() - t0, warnings)
+    except Exception as err:  # noqa: BLE001 - one line, as solve_logs gives a log's internal error
+        log.debug("%s: internal error", label, exc_info=True)
+        result = LogResult(label, None, f"{label}: internal error: {type(err).__name__}: {err}",
+                           time.perf_counter() - t0, warnings)
+    if progress is not None:
+        if result.error is None:
+            print(f"{label} ({result.seconds:.2f} s) -> {result.out}", file=progress, flush=True)
+        else:
+            print(f"FAILED ({result.seconds:.2f} s) {result.error}", file=progress, flush=True)
+        for why in warnings:
+            print(f"    {why}", file=progress, flush=True)
+    return result

@@ -126,3 +126,37 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "| eyesync |" in r.stdout and "time offset dt (ms)" in r.stdout
     estimate = json.loads((tmp_path / "three_phases.json").read_text())
     assert abs(estimate["time_offset"]["value"] - 0.010) < 4 * estimate["time_offset"]["sigma"]
+
+
+def test_join_solves_a_runs_files_as_one_log(tmp_path):
+    # A service's log folder: the run split over files, each starting with the Setup (as the log child writes
+    # them), the first file's last messages again in the second (re-sent to a restarted log child). Joined,
+    # they are the whole log: the same Estimate as the one file; given in any order.
+    sim = simulate_board(BoardScenario(n_views=8, seed=9))
+    whole = write_simulation(sim, tmp_path / "whole.mcap")[0]
+    setup, rest = sim.messages[0], sim.messages[1:]
+    cut = len(rest) // 2
+    parts = [[setup] + rest[:cut], [setup] + rest[cut - 20:]]
+    for i, part in enumerate(parts):
+        with LogWriter(tmp_path / f"r1-{i:04d}.mcap") as w:
+            for topic, t, payload in part:
+                w.write(topic, payload, t)
+    files = [str(tmp_path / "r1-0001.mcap"), str(tmp_path / "r1-0000.mcap")]
+    r = run(["solve", "--join", "r1", "--out", str(tmp_path / "out"), *files])
+    assert r.returncode == 0, r.stderr
+    joined = json.loads((tmp_path / "out" / "r1.json").read_text())
+    expected = solve_log(whole)
+    np.testing.assert_allclose(joined["T_flange_camera"], expected["T_flange_camera"], atol=1e-9)
+    assert joined["stats"]["views_used"] == 8
+    assert joined["stats"]["rejected"]["by_reason"].get("duplicate", 0) >= 20  # the re-sent copies, counted once
+    # Each file alone is a different (smaller) problem: what --join is for.
+    alone = solve_log(files[1])
+    assert alone["stats"]["views_used"] < 8
+
+    # One unreadable file: one line naming it, exit 1, no Estimate, no traceback.
+    (tmp_path / "r1-0002.mcap").write_bytes(b"not an mcap file")
+    r = run(["solve", "--join", "r1b", "--out", str(tmp_path / "out"), *files, str(tmp_path / "r1-0002.mcap")])
+    assert r.returncode == 1 and "r1-0002.mcap" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "out" / "r1b.json").exists()
+    r = run(["solve", "--join", "../x", "--out", str(tmp_path / "out"), *files])
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
