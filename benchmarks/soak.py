@@ -23,12 +23,11 @@ to ``eyesync solve`` of the logs.
 - At the end (publisher done, the service drained): the service is stopped with SIGTERM (exit 0 asked for)
   and its final Estimate caught; the logs are read back (``service.log.read_log``) and compared with the
   ``status`` counters: for each input topic, accepted messages not in a file must be at most
-  ``log_errors``, and no file may hold a message that was not accepted. ``eyesync solve`` solves each log
-  file on its own (the service starts a new file every 10 minutes and after its log child died), so it is
-  run on the files (each must solve), and the final Estimate is compared, in the solve's sigmas (X
-  translation per axis, dt, dz, da), with the batch answer of all the files together: an ``Estimator``
-  fed their records in log-time order as ``eyesync solve`` feeds it one file, once unwindowed (what
-  ``eyesync solve`` of one joined file would give) and once with the service's batch window.
+  ``log_errors``, and no file may hold a message that was not accepted. ``eyesync solve`` of each log file
+  on its own (the service starts a new file every 10 minutes and after its log child died: each must
+  solve), and ``eyesync solve --join`` of them all (the run as one log) is what the final Estimate is
+  compared with, in the joined solve's sigmas (X translation per axis, dt, dz, da); and, for the record,
+  one solve of all the records with the service's batch window (an ``Estimator`` with ``max_line_frames``).
   RSS of the service with its children is sampled every ``--sample-period`` s (``service_load.Sampler``).
 - Crashes: the service process alive until SIGTERM and exiting 0, ``internal_errors`` empty, no
   ``Traceback`` on its stderr, ``children_lost`` empty, and each child restarted once after its kill.
@@ -295,6 +294,23 @@ def solve_logs(log_dir: Path, out_dir: Path, timeout: float) -> dict:
             "last_file_estimate": _load(out_dir / (Path(files[-1]).stem + ".json")) if files else None}
 
 
+def solve_logs_joined(log_dir: Path, out_dir: Path, timeout: float) -> tuple[dict | None, float, str | None]:
+    """``eyesync solve --join`` of every log file of ``log_dir``: the run's files as one log (its Estimate,
+    seconds, and why there is none)."""
+    files = sorted(str(p) for p in log_dir.glob("*.mcap"))
+    t0 = time.time()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "eyesync.clients.cli", "solve", "--quiet", "--join", "joined",
+                               "--out", str(out_dir), *files], cwd=REPO, capture_output=True, text=True,
+                              timeout=timeout, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    except subprocess.TimeoutExpired:
+        return None, time.time() - t0, f"not finished in {timeout:g} s"
+    got = _load(out_dir / "joined.json")
+    if proc.returncode != 0 or got is None:
+        return None, time.time() - t0, f"exit {proc.returncode}: {proc.stderr[-500:]}"
+    return got, time.time() - t0, None
+
+
 def _load(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
@@ -506,8 +522,11 @@ def run(args, workdir: Path) -> dict:
     # eyesync solve of the logs (per file), and the batch answer of all of them together, against the final.
     joined = {}
     for label, window in (("service_window", args.batch_line_frames), ("unwindowed", None)):
-        est, secs, err = solve_joined_process(service.log_dir, window, workdir / f"joined-{label}.json",
-                                              args.solve_timeout)
+        if window is None:  # what a user runs: eyesync solve --join of the log folder's files
+            est, secs, err = solve_logs_joined(service.log_dir, workdir / "joined", args.solve_timeout)
+        else:  # one solve of everything with the service's window (summaries made after it, so none here)
+            est, secs, err = solve_joined_process(service.log_dir, window, workdir / f"joined-{label}.json",
+                                                  args.solve_timeout)
         joined[label] = {"seconds": secs, "error": err,
                          "final_vs_this_sigma": sigma_distances(final, est) if final and est else None}
         print(f"joined batch solve ({label}): {secs:.0f} s, final vs it (its sigmas): "

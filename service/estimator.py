@@ -363,7 +363,7 @@ class Estimator:
         rms = reprojection_rms(spec, views, values)
         self.last_solution = (spec, views, values)
         stats = {
-            "joint_states": len(self.joints),
+            "joint_states": self.joints.added,  # every one accepted, also those pruned since (bounded memory)
             "target_detections": len(self.targets),
             "line_detections": len(self.lines) + sum(x.frames for x in self.summaries),
             "line_frames_summarized": sum(x.frames for x in self.summaries),

@@ -24,6 +24,8 @@ class JointBuffer:
         self._positions: list[np.ndarray] = []
         self.seen = SeqWindow(None)  # the seqs and stamps held (rebuilt by ``prune``)
         self.out_of_order = 0
+        self.added = 0  # states ever added, pruned ones too
+        self._seq_range: tuple[int, int] | None = None  # lowest and highest seq ever added (``gaps``)
         self._cache = None
 
     def __len__(self) -> int:
@@ -37,7 +39,13 @@ class JointBuffer:
         self._stamps.insert(i, js.stamp)
         self._seqs.insert(i, js.seq)
         self._positions.insert(i, js.position)
+        self._counted(js.seq, js.seq, 1)
         self._cache = None
+
+    def _counted(self, lo: int, hi: int, n: int) -> None:
+        self.added += n
+        self._seq_range = (lo, hi) if self._seq_range is None else (min(lo, self._seq_range[0]),
+                                                                    max(hi, self._seq_range[1]))
 
     def add_batch(self, stamps: np.ndarray, seqs: np.ndarray, positions: np.ndarray) -> None:
         """``add`` of states (B,) s, (B,) seqs, (B, n) rad that ``seen.check_batch`` has just accepted."""
@@ -47,6 +55,7 @@ class JointBuffer:
             self._stamps.extend(t)
             self._seqs.extend(seqs.tolist())
             self._positions.extend(positions)
+            self._counted(int(seqs.min()), int(seqs.max()), len(t))
             self._cache = None
             return
         for stamp, seq, q in zip(t, seqs.tolist(), positions):
@@ -80,10 +89,11 @@ class JointBuffer:
 
     @property
     def gaps(self) -> int:
-        """Joint states missing by ``seq`` between the first and the last received."""
-        if not self._seqs:
+        """Joint states missing by ``seq`` between the lowest and the highest received (pruned ones count as
+        received)."""
+        if self._seq_range is None:
             return 0
-        return max(self._seqs) - min(self._seqs) + 1 - len(self._seqs)
+        return max(0, self._seq_range[1] - self._seq_range[0] + 1 - self.added)
 
     def bracket(self, t: float, max_gap: float) -> int | None:
         """Index ``i`` with ``stamps[i] <= t <= stamps[i+1]`` and a gap ``<= max_gap`` s, else ``None``."""

@@ -348,7 +348,11 @@ def test_joint_states_without_line_frames_are_bounded_to_those_near_camera_stamp
     solved = est.solve()
     n = len(est.joints)
     _bound_joints(est, max_joints=n // 4)
-    np.testing.assert_allclose(est.solve()["T_flange_camera"], solved["T_flange_camera"], atol=1e-12)
+    pruned = est.solve()
+    np.testing.assert_allclose(pruned["T_flange_camera"], solved["T_flange_camera"], atol=1e-12)
+    # The Estimate's counts are of what was received, not of what is still held.
+    assert pruned["stats"]["joint_states"] == solved["stats"]["joint_states"] == n
+    assert pruned["stats"]["joint_state_gaps"] == solved["stats"]["joint_state_gaps"]
     assert len(est.joints) < n // 2
     t, margin = est.joints.stamps, est.config.static_window + 2 * est.config.line.dt_prior_sigma + 0.1
     cams = np.array([d.stamp for d in est.targets])
