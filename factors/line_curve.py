@@ -165,17 +165,24 @@ class ReferenceCurve:
         idx, B, _ = self.basis(self.s)
         return self.xy + self.normal * np.sum(B * coefs[idx], axis=1)[:, None]
 
-    def foot(self, p2: np.ndarray, s_guess: np.ndarray | None = None):
+    def foot(self, p2: np.ndarray, s_guess: np.ndarray | None = None, *, compiled: bool = True):
         """Foot points of in-plane points ``p2`` (N, 2) on the reference.
 
         Returns ``s`` (N,), ``r(s)`` (N, 2), ``t(s)`` (N, 2), ``n(s)`` (N, 2); ``s`` is
         refined from the nearest vertex by one projection onto its tangent. With
         ``s_guess`` (N,), the arc lengths of a previous call, no KD-tree query is needed.
+        ``compiled``: the search from the guess by ``factors.kernels.fold.curve_foot`` (``False``: numpy,
+        its reference; a live frame's ~20 small calls).
         """
         if s_guess is None:
             _, i = self.tree.query(p2)
             i = np.minimum(i, len(self.s) - 2)
             s_guess = self.s[i]
+        if compiled:
+            from eyesync.factors.kernels import fold as kernel, writable
+
+            return kernel.curve_foot(writable(p2), writable(self.xy), writable(self.s), writable(self.seg_tangent),
+                                     writable(s_guess))
         # Segment i holds the foot: a few tangent steps from the guess (vertices evenly spaced),
         # so the result does not depend on where the guess came from.
         step, n_seg = self.s[1], len(self.s) - 1

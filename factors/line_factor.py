@@ -223,7 +223,7 @@ def _line_residuals_numpy(images: LineImages, rays: np.ndarray, k_px: np.ndarray
     scale = 1.0 + dz
     p = cc + (scale * lam)[:, None] * d
     p2 = plane.to_2d(p)
-    s, r, t, nrm = curve.foot(p2, s_guess)
+    s, r, t, nrm = curve.foot(p2, s_guess, compiled=False)
     idx, B, dB = curve.basis(s)
     w = np.sum(B * coefs[idx], axis=1)
     rho = images.height0 / (scale * H)

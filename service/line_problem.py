@@ -17,7 +17,8 @@ import numpy as np
 
 from eyesync.factors.camera import undistort, undistort_jacobian
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.exposure import exposure_flange_poses
+from eyesync.factors.exposure import dh_arrays, exposure_flange_poses
+from eyesync.factors.kinematics import Robot
 from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve, image_outliers, order_points_along_curve
 from eyesync.factors.line_factor import LineImages, reconstruct
 from eyesync.service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
@@ -230,13 +231,19 @@ def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndar
 
 
 def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurve, pts: LinePoints,
-                      foot: tuple | None = None) -> np.ndarray:
+                      foot: tuple | None = None, *, compiled: bool = False) -> np.ndarray:
     """(P,) px per metre across the curve at each point, at the state the points were reconstructed at
     (``LineImages.height0`` carries it to other states).
 
-    ``foot``: ``curve.foot`` of the points, when the caller has it already.
+    ``foot``: ``curve.foot`` of the points, when the caller has it already. ``compiled``: by
+    ``factors.kernels.fold.pixels_per_metre`` (this function is its reference).
     """
-    nrm = (foot or curve.foot(plane.to_2d(pts.p)))[3]
+    nrm = (foot or curve.foot(plane.to_2d(pts.p), compiled=compiled))[3]
+    if compiled:
+        from eyesync.factors.kernels import fold as kernel, writable
+
+        return kernel.pixels_per_metre(float(theta[0]), writable(pts.R), writable(pts.cc), writable(pts.depth),
+                                       writable(nrm), writable(plane.normal), float(plane.offset), writable(plane.E))
     row_dir = plane.to_2d(pts.cc + pts.R[:, :, 0]) - plane.to_2d(pts.cc)  # +u direction, in the plane
     row_dir /= np.maximum(np.linalg.norm(row_dir, axis=1, keepdims=True), 1e-12)
     cos = np.abs(np.einsum("pi,pi->p", row_dir, nrm))
@@ -250,19 +257,54 @@ def _ray_jacobian(theta: np.ndarray, skew: float, rays: np.ndarray) -> tuple[np.
 
 def line_points_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray, dt: float, c: np.ndarray | None,
                    theta: np.ndarray, skew: float, outlier_px: float) -> LinePoints:
-    """New frames' points reconstructed on the nominal plane with an existing ``system``'s robot at a solved state."""
+    """New frames' points reconstructed on the nominal plane with an existing ``system``'s robot at a solved state.
+
+    With ``system.compiled`` and a DH robot, one kernel (``factors.kernels.fold.frame_points``) does it all;
+    else (and as the kernel's reference) ``_line_points``.
+    """
+    if system.compiled and isinstance(system.robot, Robot) and len(system.joints[0]) >= 2 * _HALF_WINDOW:
+        return _line_points_compiled(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew,
+                                     system.plane, outlier_px)
     return _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
                         outlier_px)
 
 
+_HALF_WINDOW, _DEGREE = 5, 3  # factors.exposure.smooth_joints' defaults, which exposure_flange_poses uses
+
+
+def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, joints, X: np.ndarray, dt: float,
+                          theta: np.ndarray, skew: float, plane: PlaneFrame, outlier_px: float) -> LinePoints:
+    """``_line_points`` of a DH robot's frames in one call of ``factors.kernels.fold.frame_points``."""
+    from eyesync.factors.kernels import fold as kernel, writable
+
+    if len(dets) == 1:
+        pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=np.int64)
+        stamps = np.array([dets[0].stamp])
+    else:
+        pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
+        counts = np.array([len(d.points) for d in dets], dtype=np.int64)
+        stamps = np.array([d.stamp for d in dets])
+    dh, T_last, joint_cols = dh_arrays(robot)
+    ok, bad, rays, image, p, R, cc, depth, *flange = kernel.frame_points(
+        pix, counts, stamps, float(dt), writable(theta), float(skew), float(outlier_px), writable(joints[0]),
+        writable(joints[1]), _HALF_WINDOW, _DEGREE, dh, bool(robot.modified), T_last, joint_cols,
+        np.array(params, dtype=np.int64), writable(c) if c is not None else np.zeros(len(params)), writable(X),
+        writable(plane.normal), float(plane.offset))
+    if not ok:
+        raise EyesyncError("an exposure time lies outside the joint states received")
+    return LinePoints(rays, image, stamps, p, R, cc, depth, bad, tuple(flange))
+
+
 def line_images_from(pts: LinePoints, plane: PlaneFrame, curve: ReferenceCurve, theta: np.ndarray, skew: float,
-                     refine_intrinsics: bool = False, foot: tuple | None = None) -> tuple[LineImages, tuple]:
+                     refine_intrinsics: bool = False, foot: tuple | None = None, *,
+                     compiled: bool = True) -> tuple[LineImages, tuple]:
     """``LineImages`` of reconstructed points for ``curve``, and the foot points ``(s, r, t, n)`` on it.
 
     Used by the live service to fold in new frames at a solved state. The arc lengths ``s`` tell the
     caller which points fall outside the reference curve. ``foot``: ``curve.foot`` of the points, if known.
+    ``compiled``: the px per metre by a kernel (``False``: the numpy reference).
     """
-    foot = foot or curve.foot(plane.to_2d(pts.p))
+    foot = foot or curve.foot(plane.to_2d(pts.p), compiled=compiled)
     extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
-    k_px = _pixels_per_metre(theta, plane, curve, pts, foot)
+    k_px = _pixels_per_metre(theta, plane, curve, pts, foot, compiled=compiled)
     return LineImages(pts.rays, pts.image, pts.stamps, k_px, pts.cc @ plane.normal - plane.offset, *extra), foot

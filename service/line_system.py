@@ -22,13 +22,16 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
+from eyesync.factors.errors import EyesyncError
+from eyesync.factors.exposure import exposure_flange_poses
 from eyesync.factors.kinematics import Robot
-from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve
+from eyesync.factors.line_curve import _BSPLINE, _BSPLINE_D, PlaneFrame, ReferenceCurve
 from eyesync.factors.line_factor import LineImages, line_residuals
 
 # Up to this many images per evaluation chunk, the coefficient blocks of the Woodbury correction are
 # added image by image as slices (a live fold: ~0.1 ms less than the scatter by bincount it replaces).
 _SLICE_IMAGES = 8
+_NO_DRAYS, _NO_DTHETA = np.zeros((0, 2, 0)), np.zeros(0)  # intrinsics held: no ray columns
 
 @dataclass
 class LineState:
@@ -109,6 +112,9 @@ class LineSystem:
         """
         K = self.curve.n_coefficients
         n_cal = st.n_cal
+        if (self.compiled and jacobians and self.images.n_images <= self.chunk_images and 0 not in self._noise
+                and 0 in self._s_cache):
+            return self._evaluate_frames(st, flange)
         out = LineNormal(0.0)
         if jacobians:
             out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
@@ -129,6 +135,39 @@ class LineSystem:
                 ev.robust_w = self._noise[a][3]
             self._accumulate(imgs, ev, self._noise[a][:3], out, jacobians, K)
         return out
+
+    def _evaluate_frames(self, st: LineState, flange: tuple | None) -> LineNormal:
+        """``evaluate`` of one chunk at its first evaluation (a live fold: foot points seeded), in one kernel call.
+
+        ``factors.kernels.fold.frame_normal`` is ``line_residuals`` and ``_accumulate`` fused, the cameras and
+        adjoints computed inside: a frame's ~60 small numpy calls around the two kernels were most of its cost.
+        It keeps what the next evaluations hold fixed (foot points, joint noise, robust weights) as they do.
+        """
+        from eyesync.factors.kernels import fold as kernel, writable
+        from eyesync.factors.kernels.line import ROBUST_CODES
+
+        if self.robust not in ROBUST_CODES:
+            raise EyesyncError(f"robust kind must be one of {tuple(ROBUST_CODES)}, got {self.robust!r}")
+        imgs, curve, plane = self.images, self.curve, self.plane
+        if flange is None:
+            flange = exposure_flange_poses(self.robot, self.joints[0], self.joints[1], imgs.stamps + st.dt,
+                                           self.params, st.c)
+        _, V, J_c, J_q, w2 = (writable(x) for x in flange)
+        if st.theta is not None and imgs.drays_dtheta is not None:  # the rays follow the intrinsics
+            drays, dtheta = writable(imgs.drays_dtheta), writable(np.asarray(st.theta) - imgs.theta0)
+            fx, fx0 = float(st.theta[0]), float(imgs.theta0[0])
+        else:
+            drays, dtheta, fx, fx0 = _NO_DRAYS, _NO_DTHETA, 1.0, 1.0
+        chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w, s, de_bf, rw = kernel.frame_normal(
+            writable(st.X), float(st.da), writable(flange[0]), V, J_c, J_q, w2, writable(imgs.image, np.int64),
+            writable(imgs.rays), writable(imgs.k_px), writable(imgs.height0), writable(plane.normal),
+            float(plane.offset), writable(plane.E), 1.0 + float(st.dz), writable(curve.xy), writable(curve.s),
+            writable(curve.seg_tangent), float(curve.knot_spacing), int(curve.n_coefficients), _BSPLINE, _BSPLINE_D,
+            writable(st.coefs), writable(self._s_cache[0]), float(self.pixel_sigma), ROBUST_CODES[self.robust],
+            float(self.robust_k), float(self.joint_sigma), drays, dtheta, fx, fx0)
+        self._s_cache[0] = s
+        self._noise[0] = (de_bf, J_q, w2, rw)
+        return LineNormal(chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w)
 
     def _accumulate(self, imgs: LineImages, ev, noise: tuple, out: LineNormal, jacobians: bool, K: int) -> None:
         """Add one chunk's ``chi2`` (and blocks) to ``out``: ``factors.kernels.normal`` or its numpy reference."""

@@ -22,9 +22,11 @@ from __future__ import annotations
 import importlib
 import logging
 
+import numpy as np
+
 log = logging.getLogger(__name__)
 
-MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers")  # in the order they call each other
+MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers", "fold")  # in the order they call each other
 
 
 def load_cached() -> int:
@@ -55,3 +57,20 @@ def load_cached() -> int:
             except Exception as err:  # noqa: BLE001 - an optimisation only: never stop a start for it
                 log.info("numba cache of %s.%s not loaded ahead: %s", name, disp.__name__, err)
     return loaded
+
+
+def writable(a, dtype=float):
+    """``a`` as a C-contiguous, writable array of ``dtype`` (copied only when it is not one already).
+
+    numba compiles a read-only array (a parsed message's points, a frozen pose) as another type: one more
+    signature to compile and cache for every kernel it reaches.
+    """
+    want = _F8 if dtype is float else np.dtype(dtype)
+    if type(a) is np.ndarray and a.dtype is want:  # (dtype singletons: another byte order is copied)
+        flags = a.flags  # a new object at each access
+        if flags.c_contiguous and flags.writeable:
+            return a
+    return np.array(a, dtype=want, order="C")
+
+
+_F8 = np.dtype(float)

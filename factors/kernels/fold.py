@@ -1,0 +1,311 @@
+"""A live frame's fold as a few compiled calls: its points on the plane, their foot points, its normal equations.
+
+A 30-point line frame folded live (``service.incremental.IncrementalLine.fold``) cost ~1 ms in ~200
+small numpy calls, the arithmetic itself a few microseconds. The references, kept and tested against
+these to 1e-10 (tests/test_fold_kernels.py):
+
+- ``frame_points``: ``service.line_problem._line_points`` (gross outliers, undistortion, the flange
+  poses at exposure, the rays met with the nominal plane) for a DH robot;
+- ``undistort_points``: ``factors.camera.undistort`` (OpenCV's iterative inverse, same iteration);
+- ``curve_foot``: ``factors.line_curve.ReferenceCurve.foot`` from known arc lengths;
+- ``pixels_per_metre``: ``service.line_problem._pixels_per_metre``;
+- ``frame_normal``: ``service.line_system.LineSystem.evaluate`` on one chunk at its first evaluation
+  (``factors.line_factor.line_residuals`` and the accumulation, with ``X Rz(da)``, the cameras and the
+  adjoints they need computed here).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from eyesync.factors.kernels.exposure import dh_jacobian_batch, smooth_fit
+from eyesync.factors.kernels.line import _foot, line_eval
+from eyesync.factors.kernels.normal import accumulate, symmetrize_lower
+from eyesync.factors.kernels.outliers import image_outliers
+
+
+@njit(cache=True)
+def undistort_points(u, v, fx, fy, cx, cy, skew, dist, max_iter, eps):
+    """Normalized undistorted ``(x, y)`` (N, 2) of pixels ``u, v`` (N,): ``cv2.undistortPoints``'s iteration.
+
+    ``dist`` (5,) ``[k1, k2, p1, p2, k3]``; the skew is taken out first as ``factors.camera.undistort`` does.
+    The loop stops as OpenCV's does (``criteria`` COUNT | EPS): after ``max_iter`` steps or once the
+    re-projection of the estimate is within ``eps`` px of the pixel.
+    """
+    N = u.shape[0]
+    out = np.empty((N, 2))
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    ifx, ify = 1.0 / fx, 1.0 / fy
+    for p in range(N):
+        uu = u[p] - skew * (v[p] - cy) / fy
+        vv = v[p]
+        x0 = (uu - cx) * ifx
+        y0 = (vv - cy) * ify
+        x, y = x0, y0
+        error = 1.7976931348623157e308
+        for _ in range(max_iter):
+            if error < eps:
+                break
+            r2 = x * x + y * y
+            icdist = 1.0 / (1.0 + ((k3 * r2 + k2) * r2 + k1) * r2)
+            if icdist < 0:  # OpenCV: the iteration diverges, keep the distorted point
+                x, y = x0, y0
+                break
+            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            xn = (x0 - dx) * icdist
+            yn = (y0 - dy) * icdist
+            if xn == x and yn == y:  # a fixed point to the last bit: every further step returns it (OpenCV's too)
+                break
+            x, y = xn, yn
+            r2 = x * x + y * y  # the re-projection, term by term as OpenCV writes it
+            r4 = r2 * r2
+            r6 = r4 * r2
+            a1 = 2.0 * x * y
+            cdist = 1.0 + k1 * r2 + k2 * r4 + k3 * r6
+            xd = x * cdist + p1 * a1 + p2 * (r2 + 2.0 * x * x)
+            yd = y * cdist + p1 * (r2 + 2.0 * y * y) + p2 * a1
+            error = np.sqrt((xd * fx + cx - uu) ** 2 + (yd * fy + cy - vv) ** 2)
+        out[p, 0] = x
+        out[p, 1] = y
+    return out
+
+
+@njit(cache=True)
+def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_stamps, joint_positions,
+                 half_window, degree, dh, modified, T_last, joint_cols, param_cols, c, X, normal, offset):
+    """Line points of images reconstructed on the nominal plane (dz = da = 0): ``_line_points``'s outputs.
+
+    ``pix`` (P0, 2) the images' pixels in order, ``counts`` (M,) per image, ``cam_stamps`` (M,); the
+    joint states ``joint_stamps`` (K,) (K >= 2 ``half_window``), ``joint_positions`` (K, n); a DH robot
+    ``dh`` (n, 4) with corrections ``c`` (m,) at ``param_cols`` (also ``J_c``'s columns; zeros: uncorrected),
+    ``joint_cols`` (n,) its zero-offset columns. Returns ``ok`` (False: an exposure time lies outside the joint states), ``bad`` (P0,),
+    ``rays`` (P, 3), ``image`` (P,), ``p`` (P, 3), ``R`` (P, 3, 3), ``cc`` (P, 3), ``depth`` (P,) and the
+    flange poses ``T`` (M, 4, 4), ``V`` (M, 6), ``J_c`` (M, 6, m), ``J_q`` (M, 6, n), ``w2`` (M,).
+    """
+    M, P0 = counts.shape[0], pix.shape[0]
+    K, n = joint_stamps.shape[0], 2 * half_window
+    starts = np.empty(M, dtype=np.int64)
+    acc = 0
+    for m in range(M):
+        starts[m] = acc
+        acc += counts[m]
+    # The exposure times' sample windows (factors.exposure.smooth_joints)
+    t = cam_stamps + dt
+    first = np.empty(M, dtype=np.int64)
+    ok = True
+    for m in range(M):
+        k = np.searchsorted(joint_stamps, t[m], side="right") - 1
+        if k < 0 or t[m] > joint_stamps[K - 1]:
+            ok = False
+        first[m] = min(max(k - half_window + 1, 0), K - n)
+    bad = image_outliers(pix[:, 0].copy(), pix[:, 1].copy(), starts, counts, outlier_px, 3, 6, 2.0)
+    empty3 = np.zeros((0, 3))
+    if not ok:
+        return (False, bad, empty3, np.zeros(0, dtype=np.int64), empty3, np.zeros((0, 3, 3)), empty3, np.zeros(0),
+                np.zeros((0, 4, 4)), np.zeros((0, 6)), np.zeros((0, 6, 0)), np.zeros((0, 6, 0)), np.zeros(0))
+    q, qdot, _, w = smooth_fit(joint_stamps, joint_positions, t, first, n, degree, half_window)
+    dhc = dh.copy()
+    nc = param_cols.shape[0]
+    for j in range(nc):
+        dhc[param_cols[j] // 4, param_cols[j] % 4] += c[j]
+    T, J = dh_jacobian_batch(dhc, q, modified, T_last)
+    nq = joint_cols.shape[0]
+    J_q = np.empty((M, 6, nq))
+    J_c = np.empty((M, 6, nc))
+    V = np.zeros((M, 6))
+    w2 = np.zeros(M)
+    for m in range(M):
+        for i in range(6):
+            for j in range(nq):
+                J_q[m, i, j] = J[m, i, joint_cols[j]]
+                V[m, i] += J_q[m, i, j] * qdot[m, j]
+            for j in range(nc):
+                J_c[m, i, j] = J[m, i, param_cols[j]]
+        for j in range(n):
+            w2[m] += w[m, j] * w[m, j]
+    # The points kept, undistorted, met with the plane from their image's camera T X
+    P = 0
+    for p in range(P0):
+        if not bad[p]:
+            P += 1
+    image = np.empty(P, dtype=np.int64)
+    u = np.empty(P)
+    v = np.empty(P)
+    j = 0
+    for m in range(M):
+        for p in range(starts[m], starts[m] + counts[m]):
+            if not bad[p]:
+                image[j] = m
+                u[j] = pix[p, 0]
+                v[j] = pix[p, 1]
+                j += 1
+    dist = np.zeros(5)
+    for i in range(min(theta.shape[0] - 4, 5)):
+        dist[i] = theta[4 + i]
+    xy = undistort_points(u, v, theta[0], theta[1], theta[2], theta[3], skew, dist, 50, 1e-14)
+    T_cam = np.empty((M, 4, 4))
+    for m in range(M):
+        for i in range(4):
+            for k in range(4):
+                T_cam[m, i, k] = T[m, i, 0] * X[0, k] + T[m, i, 1] * X[1, k] + T[m, i, 2] * X[2, k] + T[m, i, 3] * X[3, k]
+    rays = np.empty((P, 3))
+    p_out = np.empty((P, 3))
+    R = np.empty((P, 3, 3))
+    cc = np.empty((P, 3))
+    depth = np.empty(P)
+    d = np.empty(3)
+    for p in range(P):
+        m = image[p]
+        rays[p, 0], rays[p, 1], rays[p, 2] = xy[p, 0], xy[p, 1], 1.0
+        dn, cn = 0.0, 0.0
+        for i in range(3):
+            d[i] = T_cam[m, i, 0] * rays[p, 0] + T_cam[m, i, 1] * rays[p, 1] + T_cam[m, i, 2]
+            dn += d[i] * normal[i]
+            cn += T_cam[m, i, 3] * normal[i]
+            cc[p, i] = T_cam[m, i, 3]
+            for k in range(3):
+                R[p, i, k] = T_cam[m, i, k]
+        lam = (offset - cn) / dn
+        dep = 0.0
+        for i in range(3):
+            p_out[p, i] = cc[p, i] + lam * d[i]
+            dep += (p_out[p, i] - cc[p, i]) * T_cam[m, i, 2]
+        depth[p] = dep
+    return True, bad, rays, image, p_out, R, cc, depth, T, V, J_c, J_q, w2
+
+
+@njit(cache=True)
+def to_2d(p, normal, offset, E):
+    """``PlaneFrame.to_2d``: in-plane coordinates (N, 2) of points (N, 3)."""
+    N = p.shape[0]
+    out = np.empty((N, 2))
+    for i in range(N):
+        q0, q1, q2 = p[i, 0] - normal[0] * offset, p[i, 1] - normal[1] * offset, p[i, 2] - normal[2] * offset
+        out[i, 0] = q0 * E[0, 0] + q1 * E[1, 0] + q2 * E[2, 0]
+        out[i, 1] = q0 * E[0, 1] + q1 * E[1, 1] + q2 * E[2, 1]
+    return out
+
+
+@njit(cache=True)
+def curve_foot(p2, xy, s_vert, seg_t, s_guess):
+    """``ReferenceCurve.foot`` of points (N, 2) from arc lengths ``s_guess`` (N,): ``s``, ``r``, ``t``, ``n``."""
+    N = p2.shape[0]
+    s = np.empty(N)
+    r = np.empty((N, 2))
+    t = np.empty((N, 2))
+    nrm = np.empty((N, 2))
+    for p in range(N):
+        i, sp = _foot(p2[p, 0], p2[p, 1], xy, s_vert, seg_t, s_guess[p])
+        tx, ty = seg_t[i, 0], seg_t[i, 1]
+        s[p] = sp
+        r[p, 0] = xy[i, 0] + tx * (sp - s_vert[i])
+        r[p, 1] = xy[i, 1] + ty * (sp - s_vert[i])
+        t[p, 0], t[p, 1] = tx, ty
+        nrm[p, 0], nrm[p, 1] = -ty, tx
+    return s, r, t, nrm
+
+
+@njit(cache=True)
+def pixels_per_metre(fx, R, cc, depth, nrm, normal, offset, E):
+    """(P,) px per metre across the curve (normals ``nrm`` (P, 2)) along each point's image row ``R[:, :, 0]``."""
+    P = depth.shape[0]
+    out = np.empty(P)
+    for p in range(P):
+        a0, a1, b0, b1 = 0.0, 0.0, 0.0, 0.0
+        for i in range(3):  # to_2d(cc + R[:, :, 0]) - to_2d(cc), as the reference computes it
+            q = cc[p, i] - normal[i] * offset
+            qa = cc[p, i] + R[p, i, 0] - normal[i] * offset
+            a0 += qa * E[i, 0]
+            a1 += qa * E[i, 1]
+            b0 += q * E[i, 0]
+            b1 += q * E[i, 1]
+        r0, r1 = a0 - b0, a1 - b1
+        norm = max(np.sqrt(r0 * r0 + r1 * r1), 1e-12)
+        cos = abs(r0 / norm * nrm[p, 0] + r1 / norm * nrm[p, 1])
+        out[p] = fx / depth[p] / max(cos, 0.2)
+    return out
+
+
+@njit(cache=True)
+def _adjoint(R, t):
+    """``Pose3.AdjointMap`` (6, 6) of ``[R, t]``: ``[[R, 0], [t^ R, R]]``."""
+    A = np.zeros((6, 6))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = R[i, j]
+            A[3 + i, 3 + j] = R[i, j]
+    for j in range(3):  # t^ R: rows t x R[:, j]
+        A[3, j] = t[1] * R[2, j] - t[2] * R[1, j]
+        A[4, j] = t[2] * R[0, j] - t[0] * R[2, j]
+        A[5, j] = t[0] * R[1, j] - t[1] * R[0, j]
+    return A
+
+
+@njit(cache=True)
+def frame_normal(X, da, T_bf, V, J_c, J_q, w2, image, rays, k_px, height0, normal, offset, E, scale, xy, s_vert,
+                 seg_t, knot_spacing, n_coef, bs, bsd, coefs, s_guess, pixel_sigma, robust, robust_k, joint_sigma,
+                 drays, dtheta, fx, fx0):
+    """The images' ``chi2`` and normal-equation blocks (``LineNormal``) at ``X`` (4, 4), ``da``, ``scale = 1 + dz``.
+
+    ``T_bf``, ``V``, ``J_c``, ``J_q``, ``w2``: the images' flange poses at exposure (``exposure_flange_poses``);
+    ``drays`` (P, 2, n_theta) and ``dtheta = theta - theta0`` move the rays with the intrinsics (n_theta = 0:
+    held), ``fx``/``fx0`` their focal lengths. Returns ``chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w`` and, for
+    the next evaluations, ``s`` (P,), ``de_bf`` (P, 6) and the robust weights (P,).
+    """
+    P, M = image.shape[0], T_bf.shape[0]
+    n_th = dtheta.shape[0]
+    # X Rz(da), the cameras T_bf X Rz(da), Ad((X Rz)^-1) and Ad(Rz(-da))
+    ca, sa = np.cos(da), np.sin(da)
+    XR = X.copy()
+    for i in range(4):
+        XR[i, 0] = X[i, 0] * ca + X[i, 1] * sa
+        XR[i, 1] = -X[i, 0] * sa + X[i, 1] * ca
+    T_cam = np.empty((M, 4, 4))
+    for m in range(M):
+        for i in range(4):
+            for k in range(4):
+                T_cam[m, i, k] = (T_bf[m, i, 0] * XR[0, k] + T_bf[m, i, 1] * XR[1, k] + T_bf[m, i, 2] * XR[2, k]
+                                  + T_bf[m, i, 3] * XR[3, k])
+    Rt = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Rt[i, j] = XR[j, i]
+    ti = np.zeros(3)
+    for i in range(3):
+        ti[i] = -(Rt[i, 0] * XR[0, 3] + Rt[i, 1] * XR[1, 3] + Rt[i, 2] * XR[2, 3])
+    ad_inv_xr = _adjoint(Rt, ti)
+    Rz = np.eye(3)
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1] = ca, sa, -sa, ca  # Rz(-da)
+    ad_rz = _adjoint(Rz, np.zeros(3))
+    r = rays
+    kp = k_px
+    if n_th:  # the rays follow the intrinsics to first order, the px per metre the focal length
+        r = rays.copy()
+        kp = k_px * (fx / fx0)
+        for p in range(P):
+            for a in range(2):
+                acc = 0.0
+                for c in range(n_th):
+                    acc += drays[p, a, c] * dtheta[c]
+                r[p, a] += acc
+    e, rw, s, J_cal, idx, J_coef, de_bf = line_eval(
+        T_cam, image, r, kp, height0, normal, offset, E, scale, xy, s_vert, seg_t, knot_spacing, n_coef, bs, bsd,
+        coefs, s_guess, pixel_sigma, robust, robust_k, True, ad_inv_xr, ad_rz, V, J_c, drays, n_th)
+    C = J_cal.shape[1]
+    if n_th:
+        for p in range(P):
+            J_cal[p, C - n_th] += e[p] / fx  # d rho / d fx
+    lam = rw / pixel_sigma**2
+    starts = np.zeros(M + 1, dtype=np.int64)
+    for p in range(P):
+        starts[image[p] + 1] += 1
+    for m in range(M):
+        starts[m + 1] += starts[m]
+    H_cal, H_cal_w, H_w = np.zeros((C, C)), np.zeros((C, n_coef)), np.zeros((n_coef, n_coef))
+    eta_cal, eta_w = np.zeros(C), np.zeros(n_coef)
+    chi2 = accumulate(lam, e, starts, J_cal, idx, J_coef, de_bf, J_q, w2, joint_sigma, True,
+                      H_cal, H_cal_w, H_w, eta_cal, eta_w)
+    symmetrize_lower(H_cal)
+    return chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w, s, de_bf, rw
