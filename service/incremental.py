@@ -230,7 +230,7 @@ class IncrementalLine:
         keep = np.flatnonzero(counts >= _MIN_POINTS)
         if len(keep) == 0:
             return FrameFold(0, len(dets))
-        sel = inside & np.isin(images.image, keep)
+        sel = inside & (counts >= _MIN_POINTS)[images.image]  # the points of the images kept (np.isin: ~40 us)
         system.images = images.points(sel, keep)
         system.seed_foot_points(s[sel])  # found above: the evaluation needs no KD-tree search
         ln = system.evaluate(dataclasses.replace(st, coefs=self.coefs), jacobians=True,

@@ -31,6 +31,10 @@ from eyesync.factors.line_factor import LineImages, line_residuals
 # Up to this many images per evaluation chunk, the coefficient blocks of the Woodbury correction are
 # added image by image as slices (a live fold: ~0.1 ms less than the scatter by bincount it replaces).
 _SLICE_IMAGES = 8
+# A fold's first evaluation of this many images at most runs as one fused kernel (``_evaluate_frames``): the
+# live path (one frame, or a refold's dozen). A batch solve's evaluations keep the path they always had (in
+# chunks of 2000 images the calls around the kernels cost nothing).
+_FUSED_IMAGES = 16
 _NO_DRAYS, _NO_DTHETA = np.zeros((0, 2, 0)), np.zeros(0)  # intrinsics held: no ray columns
 
 @dataclass
@@ -112,8 +116,8 @@ class LineSystem:
         """
         K = self.curve.n_coefficients
         n_cal = st.n_cal
-        if (self.compiled and jacobians and self.images.n_images <= self.chunk_images and 0 not in self._noise
-                and 0 in self._s_cache):
+        if (self.compiled and jacobians and self.images.n_images <= min(_FUSED_IMAGES, self.chunk_images)
+                and 0 not in self._noise and 0 in self._s_cache):
             return self._evaluate_frames(st, flange)
         out = LineNormal(0.0)
         if jacobians:
@@ -143,7 +147,7 @@ class LineSystem:
         adjoints computed inside: a frame's ~60 small numpy calls around the two kernels were most of its cost.
         It keeps what the next evaluations hold fixed (foot points, joint noise, robust weights) as they do.
         """
-        from eyesync.factors.kernels import fold as kernel, writable
+        from eyesync.factors.kernels import I8, fold as kernel, writable
         from eyesync.factors.kernels.line import ROBUST_CODES
 
         if self.robust not in ROBUST_CODES:
@@ -159,7 +163,7 @@ class LineSystem:
         else:
             drays, dtheta, fx, fx0 = _NO_DRAYS, _NO_DTHETA, 1.0, 1.0
         chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w, s, de_bf, rw = kernel.frame_normal(
-            writable(st.X), float(st.da), writable(flange[0]), V, J_c, J_q, w2, writable(imgs.image, np.int64),
+            writable(st.X), float(st.da), writable(flange[0]), V, J_c, J_q, w2, writable(imgs.image, I8),
             writable(imgs.rays), writable(imgs.k_px), writable(imgs.height0), writable(plane.normal),
             float(plane.offset), writable(plane.E), 1.0 + float(st.dz), writable(curve.xy), writable(curve.s),
             writable(curve.seg_tangent), float(curve.knot_spacing), int(curve.n_coefficients), _BSPLINE, _BSPLINE_D,

@@ -170,7 +170,8 @@ def test_fold_kernels_equal_numpy_end_to_end():
     anchor = est.last_line_anchor
     lives = []
     for compiled in (True, False):
-        live = IncrementalLine(dataclasses.replace(anchor, system=dataclasses.replace(anchor.system, compiled=compiled)))
+        system = dataclasses.replace(anchor.system, compiled=compiled)
+        live = IncrementalLine(dataclasses.replace(anchor, system=system))
         for d in dets:
             live.fold([d], joints)
         lives.append(live)

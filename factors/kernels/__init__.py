@@ -26,7 +26,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers", "fold")  # in the order they call each other
+MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers", "fold")  # callees first
 
 
 def load_cached() -> int:
@@ -59,18 +59,17 @@ def load_cached() -> int:
     return loaded
 
 
-def writable(a, dtype=float):
-    """``a`` as a C-contiguous, writable array of ``dtype`` (copied only when it is not one already).
+def writable(a, dtype=None):
+    """``a`` as a C-contiguous, writable array of ``dtype`` (float64 by default; copied only when it is not one).
 
-    numba compiles a read-only array (a parsed message's points, a frozen pose) as another type: one more
-    signature to compile and cache for every kernel it reaches.
+    numba compiles a read-only array (a parsed message's points, a frozen pose) or a Fortran-ordered one
+    (``gtsam.Pose3.matrix()``) as another type: one more signature to compile and cache for every kernel it
+    reaches. (~0.3 us when nothing is copied: dtype instances of the builtin types are singletons.)
     """
-    want = _F8 if dtype is float else np.dtype(dtype)
-    if type(a) is np.ndarray and a.dtype is want:  # (dtype singletons: another byte order is copied)
-        flags = a.flags  # a new object at each access
-        if flags.c_contiguous and flags.writeable:
-            return a
+    want = F8 if dtype is None else dtype
+    if type(a) is np.ndarray and a.dtype is want and a.flags.carray:  # carray: C-contiguous, aligned, writeable
+        return a
     return np.array(a, dtype=want, order="C")
 
 
-_F8 = np.dtype(float)
+F8, I8 = np.dtype(np.float64), np.dtype(np.int64)

@@ -12,6 +12,10 @@ these to 1e-10 (tests/test_fold_kernels.py):
 - ``frame_normal``: ``service.line_system.LineSystem.evaluate`` on one chunk at its first evaluation
   (``factors.line_factor.line_residuals`` and the accumulation, with ``X Rz(da)``, the cameras and the
   adjoints they need computed here).
+
+These call the kernels of ``line``, ``normal``, ``exposure``, ``dh`` and ``outliers``, which numba compiles
+into them: its on-disk cache checks only this file's time stamp, so after an edit there the cached code
+here is stale until this file changes too (or ``__pycache__`` is cleared; CI starts without a cache).
 """
 
 from __future__ import annotations
@@ -77,12 +81,13 @@ def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_sta
                  half_window, degree, dh, modified, T_last, joint_cols, param_cols, c, X, normal, offset):
     """Line points of images reconstructed on the nominal plane (dz = da = 0): ``_line_points``'s outputs.
 
-    ``pix`` (P0, 2) the images' pixels in order, ``counts`` (M,) per image, ``cam_stamps`` (M,); the
-    joint states ``joint_stamps`` (K,) (K >= 2 ``half_window``), ``joint_positions`` (K, n); a DH robot
-    ``dh`` (n, 4) with corrections ``c`` (m,) at ``param_cols`` (also ``J_c``'s columns; zeros: uncorrected),
-    ``joint_cols`` (n,) its zero-offset columns. Returns ``ok`` (False: an exposure time lies outside the joint states), ``bad`` (P0,),
-    ``rays`` (P, 3), ``image`` (P,), ``p`` (P, 3), ``R`` (P, 3, 3), ``cc`` (P, 3), ``depth`` (P,) and the
-    flange poses ``T`` (M, 4, 4), ``V`` (M, 6), ``J_c`` (M, 6, m), ``J_q`` (M, 6, n), ``w2`` (M,).
+    ``pix`` (P0, 2) the images' pixels in order, ``counts`` (M,) per image, ``cam_stamps`` (M,); the joint
+    states ``joint_stamps`` (K,) (K >= 2 ``half_window``), ``joint_positions`` (K, n); a DH robot ``dh``
+    (n, 4) with corrections ``c`` (m,) at ``param_cols`` (also ``J_c``'s columns; zeros: uncorrected),
+    ``joint_cols`` (n,) its zero-offset columns. Returns ``ok`` (False: an exposure time lies outside the
+    joint states), ``bad`` (P0,), ``rays`` (P, 3), ``image`` (P,), ``p`` (P, 3), ``R`` (P, 3, 3), ``cc``
+    (P, 3), ``depth`` (P,) and the flange poses ``T`` (M, 4, 4), ``V`` (M, 6), ``J_c`` (M, 6, m), ``J_q``
+    (M, 6, n), ``w2`` (M,).
     """
     M, P0 = counts.shape[0], pix.shape[0]
     K, n = joint_stamps.shape[0], 2 * half_window
@@ -149,7 +154,8 @@ def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_sta
     for m in range(M):
         for i in range(4):
             for k in range(4):
-                T_cam[m, i, k] = T[m, i, 0] * X[0, k] + T[m, i, 1] * X[1, k] + T[m, i, 2] * X[2, k] + T[m, i, 3] * X[3, k]
+                T_cam[m, i, k] = (T[m, i, 0] * X[0, k] + T[m, i, 1] * X[1, k] + T[m, i, 2] * X[2, k]
+                                  + T[m, i, 3] * X[3, k])
     rays = np.empty((P, 3))
     p_out = np.empty((P, 3))
     R = np.empty((P, 3, 3))
