@@ -64,10 +64,11 @@ def writable(a, dtype=None):
 
     numba compiles a read-only array (a parsed message's points, a frozen pose) or a Fortran-ordered one
     (``gtsam.Pose3.matrix()``) as another type: one more signature to compile and cache for every kernel it
-    reaches. (~0.3 us when nothing is copied: dtype instances of the builtin types are singletons.)
+    reaches. (~0.3 us when nothing is copied.)
     """
     want = F8 if dtype is None else dtype
-    if type(a) is np.ndarray and a.dtype is want and a.flags.carray:  # carray: C-contiguous, aligned, writeable
+    # (==, not is: an unpickled array's dtype, or one numba returns, is another instance of float64)
+    if type(a) is np.ndarray and a.dtype == want and a.flags.carray:  # carray: C-contiguous, aligned, writeable
         return a
     return np.array(a, dtype=want, order="C")
 
