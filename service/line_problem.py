@@ -250,8 +250,16 @@ def _pixels_per_metre(theta: np.ndarray, plane: PlaneFrame, curve: ReferenceCurv
     return theta[0] / pts.depth / np.maximum(cos, 0.2)
 
 
-def _ray_jacobian(theta: np.ndarray, skew: float, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(d [x, y] / d theta (P, 2, n), theta0)`` of undistorted rays (P, 3) at ``theta``."""
+def _ray_jacobian(theta: np.ndarray, skew: float, rays: np.ndarray, *,
+                  compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(d [x, y] / d theta (P, 2, n), theta0)`` of undistorted rays (P, 3) at ``theta``.
+
+    ``compiled``: by ``factors.kernels.fold.undistort_jacobian`` (a live frame's ~0.3 ms of numpy in ~2 us).
+    """
+    if compiled:
+        from eyesync.factors.kernels import fold as kernel, writable
+
+        return kernel.undistort_jacobian(writable(theta), float(skew), writable(rays)), np.array(theta, dtype=float)
     return undistort_jacobian(theta, skew, rays[:, :2]), np.array(theta, dtype=float)
 
 
@@ -305,6 +313,6 @@ def line_images_from(pts: LinePoints, plane: PlaneFrame, curve: ReferenceCurve, 
     ``compiled``: the px per metre by a kernel (``False``: the numpy reference).
     """
     foot = foot or curve.foot(plane.to_2d(pts.p), compiled=compiled)
-    extra = _ray_jacobian(theta, skew, pts.rays) if refine_intrinsics else (None, None)
+    extra = _ray_jacobian(theta, skew, pts.rays, compiled=compiled) if refine_intrinsics else (None, None)
     k_px = _pixels_per_metre(theta, plane, curve, pts, foot, compiled=compiled)
     return LineImages(pts.rays, pts.image, pts.stamps, k_px, pts.cc @ plane.normal - plane.offset, *extra), foot

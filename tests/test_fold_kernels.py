@@ -18,7 +18,7 @@ THETA = np.array([640.0, 645.0, 321.0, 238.0, -0.12, 0.06, 1.1e-3, -6e-4, 0.015]
 
 
 @pytest.mark.parametrize("n_theta,skew", [(8, 0.0), (9, 0.7)])
-def test_undistort_kernel_equals_opencv(n_theta, skew):
+def test_undistort_kernels_equal_opencv_and_numpy(n_theta, skew):
     from eyesync.factors.kernels.fold import undistort_points
 
     rng = np.random.default_rng(n_theta)
@@ -28,7 +28,13 @@ def test_undistort_kernel_equals_opencv(n_theta, skew):
     dist = np.zeros(5)
     dist[:n_theta - 4] = theta[4:]
     got = undistort_points(uv[:, 0].copy(), uv[:, 1].copy(), *theta[:4], skew, dist, 50, 1e-14)
-    _close(got, undistort(theta, skew, uv))
+    xy = undistort(theta, skew, uv)
+    _close(got, xy)
+    # and the rays' derivative with the intrinsics (refined ones)
+    from eyesync.factors.camera import undistort_jacobian
+    from eyesync.factors.kernels.fold import undistort_jacobian as kernel
+
+    _close(kernel(theta, skew, np.column_stack([xy, np.ones(len(xy))])), undistort_jacobian(theta, skew, xy))
 
 
 def _frames(rng, joints, robot, n_img=5, per=24):

@@ -6,7 +6,9 @@ these to 1e-10 (tests/test_fold_kernels.py):
 
 - ``frame_points``: ``service.line_problem._line_points`` (gross outliers, undistortion, the flange
   poses at exposure, the rays met with the nominal plane) for a DH robot;
-- ``undistort_points``: ``factors.camera.undistort`` (OpenCV's iterative inverse, same iteration);
+- ``undistort_points``: ``factors.camera.undistort`` (OpenCV's iterative inverse, same iteration), and
+  ``undistort_jacobian``: ``factors.camera.undistort_jacobian`` (the rays' derivative when the intrinsics
+  are refined);
 - ``curve_foot``: ``factors.line_curve.ReferenceCurve.foot`` from known arc lengths;
 - ``pixels_per_metre``: ``service.line_problem._pixels_per_metre``;
 - ``frame_normal``: ``service.line_system.LineSystem.evaluate`` on one chunk at its first evaluation
@@ -73,6 +75,49 @@ def undistort_points(u, v, fx, fy, cx, cy, skew, dist, max_iter, eps):
             error = np.sqrt((xd * fx + cx - uu) ** 2 + (yd * fy + cy - vv) ** 2)
         out[p, 0] = x
         out[p, 1] = y
+    return out
+
+
+@njit(cache=True)
+def undistort_jacobian(theta, skew, rays):
+    """``d [x, y] / d theta`` (N, 2, n) of undistorted rays (N, 3) ``[x, y, 1]`` of fixed pixels at ``theta`` (n,)
+    (8 or 9): ``factors.camera.undistort_jacobian``, ``-(d uv / d xy)^-1 d uv / d theta``, the 2x2 inverted
+    in closed form."""
+    N, n = rays.shape[0], theta.shape[0]
+    fx, fy = theta[0], theta[1]
+    k1, k2, p1, p2 = theta[4], theta[5], theta[6], theta[7]
+    k3 = theta[8] if n > 8 else 0.0
+    out = np.zeros((N, 2, n))
+    B = np.zeros((2, n))
+    for p in range(N):
+        x, y = rays[p, 0], rays[p, 1]
+        r2 = x * x + y * y
+        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xy = x * y
+        xd = g * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
+        yd = g * y + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
+        dg = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        dxd_dx = g + 2.0 * x * x * dg + 2.0 * p1 * y + 6.0 * p2 * x
+        dxd_dy = 2.0 * x * y * dg + 2.0 * p1 * x + 2.0 * p2 * y
+        dyd_dx = dxd_dy
+        dyd_dy = g + 2.0 * y * y * dg + 6.0 * p1 * y + 2.0 * p2 * x
+        a00, a01 = fx * dxd_dx + skew * dyd_dx, fx * dxd_dy + skew * dyd_dy
+        a10, a11 = fy * dyd_dx, fy * dyd_dy
+        B[:, :] = 0.0
+        B[0, 0], B[1, 1], B[0, 2], B[1, 3] = xd, yd, 1.0, 1.0
+        dx0, dx1, dx2, dx3 = x * r2, x * r2 * r2, 2.0 * xy, r2 + 2.0 * x * x
+        dy0, dy1, dy2, dy3 = y * r2, y * r2 * r2, r2 + 2.0 * y * y, 2.0 * xy
+        B[0, 4], B[1, 4] = fx * dx0 + skew * dy0, fy * dy0
+        B[0, 5], B[1, 5] = fx * dx1 + skew * dy1, fy * dy1
+        B[0, 6], B[1, 6] = fx * dx2 + skew * dy2, fy * dy2
+        B[0, 7], B[1, 7] = fx * dx3 + skew * dy3, fy * dy3
+        if n > 8:
+            dx4, dy4 = x * r2**3, y * r2**3
+            B[0, 8], B[1, 8] = fx * dx4 + skew * dy4, fy * dy4
+        det = a00 * a11 - a01 * a10
+        for c in range(n):
+            out[p, 0, c] = -(a11 * B[0, c] - a01 * B[1, c]) / det
+            out[p, 1, c] = -(a00 * B[1, c] - a10 * B[0, c]) / det
     return out
 
 
