@@ -82,6 +82,8 @@ class LineImages:
 
     def points(self, keep: np.ndarray, images: np.ndarray) -> "LineImages":
         """The points ``keep`` (P,) bool of the images ``images`` (sorted, holding every kept point)."""
+        if len(images) == self.n_images and keep.all():  # all of them (a live frame's usual case: ~10 us saved)
+            return self
         remap = np.full(self.n_images, -1)
         remap[images] = np.arange(len(images))
         return self._take(keep, remap[self.image[keep]], self.stamps[images])

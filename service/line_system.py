@@ -101,6 +101,9 @@ class LineSystem:
     def seed_foot_points(self, s: np.ndarray) -> None:
         """Foot-point arc lengths (P,) of the images, when known, for the first evaluation's search."""
         s = np.asarray(s)
+        if self.images.n_images <= self.chunk_images:  # one chunk (a live fold)
+            self._s_cache[0] = s
+            return
         for a in range(0, self.images.n_images, self.chunk_images):
             p0, p1 = np.searchsorted(self.images.image, [a, a + self.chunk_images])
             self._s_cache[a] = s[p0:p1]
