@@ -6,9 +6,10 @@ the end: 0 crashes, every accepted message in the logs or counted as lost, and t
 to ``eyesync solve`` of the logs.
 
 - ``eyesync serve`` runs as a real child process on a free loopback port with a fresh log folder
-  (``service_load.Service``). A simdata three-phase log (``service_load.make_log``) is replayed at real
-  time by a publisher process (this script with ``--publisher``), its line following looped with stamps
-  and seq continued (``service_load.message_stream``) for ``--minutes``.
+  (``service_load.Service``). A simdata three-phase log (``service_load.make_log``) as long as the run
+  (at most 20 minutes: an hour loops its line following, stamps and seq continued,
+  ``service_load.message_stream``) is replayed at real time by a publisher process (this script with
+  ``--publisher``).
 - Hostile messages: each real message is followed or preceded, with probability ``--hostile-rate``
   (0.01), by one of: malformed JSON (the payload cut in half), wrong types (a string stamp, a dict of
   points), absurd values (a joint angle of -1e10 rad, a pixel at 1e10), out-of-range stamps (+1e6 s, and
@@ -59,6 +60,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+MAX_UNIQUE_LOG_S = 1200.0  # s of simulated data at most; longer runs loop it (its noise then repeats)
 if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
@@ -377,7 +379,13 @@ def run(args, workdir: Path) -> dict:
     duration = args.minutes * 60.0
     rng = random.Random(args.seed)
     t0 = time.perf_counter()
-    log_path, truth = make_log(workdir / "soak.mcap", args.log_seconds, args.seed)
+    # A looped log repeats its noise: each lap's errors are the same, so the solves' errors do not average
+    # down while their sigmas shrink, and (measured on a 60-s log looped for 10 minutes) the batch solve's dt
+    # depended by 15 of its sigmas on the coarse stage's subsample, which a log without repeats does not show
+    # (0.1 sigma). So the run's own length of data is simulated, up to MAX_UNIQUE_LOG_S (~50 s and 0.7 GB
+    # for 10 minutes).
+    log_seconds = args.log_seconds if args.log_seconds is not None else min(60.0 * args.minutes + 15.0, MAX_UNIQUE_LOG_S)
+    log_path, truth = make_log(workdir / "soak.mcap", log_seconds, args.seed)
     print(f"simulated the log in {time.perf_counter() - t0:.1f} s", flush=True)
     loop_start = truth["phases"]["line_following"][0] if truth and "phases" in truth else None
     # Three kill times within 10-85 % of the run, at least a tenth of the run apart, in random order.
@@ -610,7 +618,9 @@ def parse_args(argv):
     p.add_argument("--minutes", type=float, default=60.0, help="length of the soak (default: the issue's hour)")
     p.add_argument("--hostile-rate", type=float, default=0.01, help="hostile messages per real message")
     p.add_argument("--seed", type=int, default=15)
-    p.add_argument("--log-seconds", type=float, default=60.0, help="simulated seconds of the log that is looped")
+    p.add_argument("--log-seconds", type=float, default=None,
+                   help="simulated seconds of the log, looped when the run is longer (default: the run's length, "
+                        f"at most {MAX_UNIQUE_LOG_S:g} s)")
     p.add_argument("--robot", default="soak")
     p.add_argument("--prefix", default="eyesync")
     p.add_argument("--min-period", type=float, default=0.05, help="eyesync serve --min-period (s)")
