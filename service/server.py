@@ -67,7 +67,6 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
 _JOINT_BATCH = 64  # joint states taken from Zenoh's channel and checked together
-_LIVE_RELIN_PERIOD = 0.5  # s: at most this often a second Gauss-Newton pass of the live estimate
 _FORWARD_PERIOD = 0.01  # s between hand-overs of accepted messages to the log and batch processes
 # s between giving freed heap back to the OS (glibc keeps it: the service's RSS swung 290-360 MB with
 # ~60 MB of it free; a trim takes 0.2-6 ms)
@@ -93,10 +92,10 @@ class ServiceConfig:
     # up to 41 mm, 329 sigma in dz, from the batch answer; issue 15).
     diverge_sigma: float = 3.0
     max_batch_interval: float = 5.0
-    # Also a second Gauss-Newton pass of the live frames at the live estimate when it diverges (off: on the
-    # three-phase log it helped in one stretch and hurt in another, where the batch answer itself jumped by
-    # tens of its sigmas; docs/service.md).
-    relinearize_live: bool = False
+    # Also another Gauss-Newton pass of the live frames at the live estimate when it diverges
+    # (``IncrementalLine.relinearization_due``): offline on the example, 16 of 79 checks over 3 sigma of the
+    # batch of the same data without, 3 with (benchmarks/live_fold_accuracy.py).
+    relinearize_live: bool = True
     # The batch child's niceness: on a busy machine its solves (a core for ~0.5 s each) starved the worker
     # (5x real time: clusters of frames 30-80 ms late). Mild, so that it still keeps up: at +10 it fell
     # behind in an hour-long run as fast as the service could take it (session 3).
@@ -104,6 +103,12 @@ class ServiceConfig:
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
+    # Joint states wait in Zenoh's own channel (no Python per sample); bounded by count, as Zenoh's channels
+    # are: ~370 B a small joint state (measured), so 100k hold ~37 MB, ~100 s at 1 kHz. With 1M, a worker
+    # ~1000 s behind on a loaded machine held +1.3 GB (the 60-minute soak: hostile 8.5 MB ones among them).
+    # Full, Zenoh stops reading that link: the publisher's congestion control drops (counted there; here
+    # they show as joint_state_gaps) instead of this process growing.
+    joint_channel_size: int = 100_000
     # Bytes, not only messages: 150 slow-to-parse 7.4 MB messages took +1.4 GB queued. Over either bound a
     # message is rejected as "overloaded" (counted). queue_bytes: camera and Setup messages not yet taken;
     # handover_bytes: accepted messages the batch solver has not read yet (it reads between solves).
@@ -193,7 +198,6 @@ class EyesyncService:
         self._divergence = {"sigma": 0.0, "max_sigma": 0.0, "early_relinearizations": 0, "late_relinearizations": 0,
                             "live_relinearizations": 0, "relinearized_after_divergence": 0}
         self._diverged_seen = False  # a published live estimate past diverge_sigma since the last batch answer
-        self._last_live_relin = -np.inf
         self._batch_error: str | None = None
         # Live state
         self._batch: Solved | None = None  # the last batch solve's answer
@@ -260,7 +264,7 @@ class EyesyncService:
                 # callback per sample took the GIL from the worker thousands of times a second (at 5x real
                 # time the frames queued behind them: latency p99 0.44 s). Full, it blocks Zenoh's reader,
                 # so the publisher's congestion control decides (nothing is dropped here).
-                sub = s.declare_subscriber(key(p, r, topic), zenoh.handlers.FifoChannel(self.cfg.queue_size))
+                sub = s.declare_subscriber(key(p, r, topic), zenoh.handlers.FifoChannel(self.cfg.joint_channel_size))
                 self._joint_samples = sub.handler
             else:
                 sub = s.declare_subscriber(key(p, r, topic), self._on_sample_for(topic))
@@ -509,7 +513,7 @@ class EyesyncService:
                     if got is not None:
                         self._take_batch(got)
                     self._supervise()
-                self._relinearize_live_if_diverged(now)
+                self._relinearize_live_if_diverged()
                 self._request_batch_if_due(now)
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
                 self._internal_error(err)
@@ -701,19 +705,17 @@ class EyesyncService:
         ledger.folded(ready, used=fold.used, waiting=fold.waiting, now_ns=now_ns)
         self._dirty = True
 
-    def _relinearize_live_if_diverged(self, now: float) -> None:
-        """A second Gauss-Newton pass when the live estimate has moved past ``diverge_sigma`` from its anchor.
+    def _relinearize_live_if_diverged(self) -> None:
+        """Another Gauss-Newton pass when the live estimate has moved past ``diverge_sigma`` from its
+        linearization point (``IncrementalLine.relinearization_due``: half as many frames again since the last).
 
         The frames in the live estimate are folded again, linearized at that estimate
         (``IncrementalLine.relinearized``), ``REFOLD_CHUNK`` per pass like a batch answer being taken; the old
-        live estimate publishes meanwhile. At most every ``_LIVE_RELIN_PERIOD`` s; the early batch solve
-        (``_loop``) follows as soon as the solver is free.
+        live estimate publishes meanwhile. The early batch solve (``_loop``) follows as soon as the solver is free.
         """
-        if (not self.cfg.relinearize_live or self._divergence["sigma"] <= self.cfg.diverge_sigma
-                or self._ledger.adoption is not None or self._live is None
-                or not self._live.frames or now - self._last_live_relin < _LIVE_RELIN_PERIOD):
+        if (not self.cfg.relinearize_live or self._ledger.adoption is not None or self._live is None
+                or not self._live.relinearization_due(self.cfg.diverge_sigma)):
             return
-        self._last_live_relin = now
         self._divergence["sigma"] = 0.0  # measured again once the second pass is published
         self._ledger.begin_adoption(self._ledger.batch, payload=_Taking(self._batch, self._live.relinearized()))
         self._divergence["live_relinearizations"] += 1

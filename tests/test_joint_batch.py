@@ -1,5 +1,6 @@
 """Joint states checked many at a time (the live service's fast path) agree with one at a time."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -124,9 +125,12 @@ def test_an_estimator_fed_in_bulk_holds_what_one_fed_one_at_a_time_holds():
     assert [i for i, t, _ in seen] == [i for i, (t, _) in enumerate(messages) if t != "joint_states"]
 
 
-def test_the_live_service_takes_joint_states_in_bulk_and_refuses_the_bad_ones_among_them(tmp_path):
+@pytest.mark.parametrize("channel", [None, 16])
+def test_the_live_service_takes_joint_states_in_bulk_and_refuses_the_bad_ones_among_them(tmp_path, channel):
     """A real service on loopback: a burst of joint states (batches of them) with bad ones mixed in, some
-    before the Setup: every message counted, the bad ones refused by reason, the good ones all logged."""
+    before the Setup: every message counted, the bad ones refused by reason, the good ones all logged.
+    With a joint channel of 16 (bounded memory: ``joint_channel_size``) the burst fills it at once: Zenoh
+    then holds the publisher back (congestion control BLOCK) and still nothing is lost."""
     import time
 
     import zenoh
@@ -144,6 +148,8 @@ def test_the_live_service_takes_joint_states_in_bulk_and_refuses_the_bad_ones_am
            2500: _payload(102.5, 2500, q=(0.1, 20.0, 0.0, 0.0, 0.0, 0.0)), 40: _payload(100.04, 41, q=(0.1,))}
     stream = [bad.get(i, p) for i, p in enumerate(good)]
     cfg = ServiceConfig(robot="jb", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path)
+    if channel is not None:
+        cfg = dataclasses.replace(cfg, joint_channel_size=channel)
     with EyesyncService(cfg) as service, zenoh.open(ZenohOptions(connect=[endpoint]).config()) as s:
         time.sleep(0.3)
         pub = s.declare_publisher(key("eyesync", "jb", "joint_states"), congestion_control=zenoh.CongestionControl.BLOCK)
