@@ -86,7 +86,7 @@ class ServiceConfig:
     # core on a 2-core machine (at 5x real time it solved back to back: 0.6 s solves every 0.8 s).
     relinearize_duty: float = 0.33
     # The duty cycle gives way when the live estimate needs a new linearization: when the fold has moved it
-    # more than ``diverge_sigma`` of its anchor's sigmas from the anchor (any of X, dt, dz, da), the next
+    # more than ``diverge_sigma`` of its own sigmas from its linearization point (any of X, dt, dz, da), the next
     # batch solve starts as soon as the solver is free; and it never holds one back longer than
     # ``max_batch_interval`` s (one slow solve held the next back ~20 s while the live estimate drifted
     # up to 41 mm, 329 sigma in dz, from the batch answer; issue 15).
@@ -104,8 +104,8 @@ class ServiceConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
     # Joint states wait in Zenoh's own channel (no Python per sample); bounded by count, as Zenoh's channels
-    # are: ~370 B a small joint state (measured), so 100k hold ~37 MB, ~100 s at 1 kHz. With 1M, a worker
-    # ~1000 s behind on a loaded machine held +1.3 GB (the 60-minute soak: hostile 8.5 MB ones among them).
+    # are: ~370 B a small joint state (measured), so 100k hold ~37 MB, ~100 s at 1 kHz. With 1M the hour-long
+    # soak's service grew +1.3 GB while its worker was far behind (~1M samples, hostile 8.5 MB ones among them).
     # Full, Zenoh stops reading that link: the publisher's congestion control drops (counted there; here
     # they show as joint_state_gaps) instead of this process growing.
     joint_channel_size: int = 100_000
