@@ -33,11 +33,12 @@ from eyesync.service.line_system import LineState, LineSystem
 from eyesync.service.kinematic_model import copy_values, fit_board
 from eyesync.service.messages import FlangePose, TargetPose
 from eyesync.service.pose_inputs import PoseInputConfig, PoseInputs, solve_pose_inputs
-from eyesync.service.plausibility import RobotClock, accept_joint_batch, check_message, check_setup
+from eyesync.service.plausibility import RobotClock, accept_joint_batch, accept_line_batch, check_message, check_setup
 
 log = logging.getLogger(__name__)
 
 _BULK_JOINT_STATES = 256  # joint states checked together by ``add_all``
+_BULK_LINE_DETECTIONS = 64  # line detections likewise (a log's: ~30 us each one at a time, ~10 in bulk)
 MAX_EARLY_JOINT_STATES = 100_000  # joint states held before the Setup (their joint order needs it)
 MAX_TRIAL_SOLVES = 40  # trial solves spent finding the frames that make a solve fail (Estimator._quarantine)
 
@@ -121,6 +122,7 @@ class Estimator:
         and nothing in a camera message's checks depends on the joint states but a day-wide stamp window.
         """
         run: list[bytes] = []
+        lines: list[bytes] = []  # line detections in bulk too, when nobody waits for each one's verdict
         for i, (topic, payload) in enumerate(messages):
             if topic == "joint_states" and type(payload) is bytes:
                 run.append(payload)
@@ -128,14 +130,38 @@ class Estimator:
                     self.add_joint_states(run)
                     run = []
                 continue
+            if topic == "camera/line" and on_message is None and type(payload) is bytes:
+                lines.append(payload)
+                if len(lines) >= _BULK_LINE_DETECTIONS:
+                    self.add_line_detections(lines)
+                    lines = []
+                continue
             if run and topic in ("setup", "joint_states"):  # the Setup decides how joint states are read
                 self.add_joint_states(run)
                 run = []
+            if lines and topic == "setup":  # and whether there is a line plane
+                self.add_line_detections(lines)
+                lines = []
             accepted = self.add(topic, payload)
             if on_message is not None:
                 on_message(i, topic, accepted)
         if run:
             self.add_joint_states(run)
+        if lines:
+            self.add_line_detections(lines)
+
+    def add_line_detections(self, payloads: list[bytes]) -> int:
+        """``add`` of many line detections in order: at once when all are plainly valid, plausible and new
+        (``plausibility.accept_line_batch``), else one at a time. Returns how many were kept."""
+        setup = self.setup
+        dets = None
+        if setup is not None and setup.line_plane_normal is not None:
+            dets = accept_line_batch(payloads, setup, self._clock, self._line_seqs)
+        if dets is None:
+            return sum(self.add("camera/line", p) for p in payloads)
+        self.lines.extend(dets)
+        self._unvetted.extend(("camera/line", d) for d in dets)
+        return len(dets)
 
     def add_joint_states(self, payloads: list[bytes]) -> int:
         """``add`` of many joint states in order (the log's and the live stream's bulk): at once when all are

@@ -572,6 +572,40 @@ def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np
     return stamps, seqs, positions
 
 
+def line_detections_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Many plainly valid line detections at once: ``(stamps (B,) s, seqs (B,) int64, points (P, 2) px,
+    starts (B + 1,))``, detection ``i``'s points ``points[starts[i]:starts[i + 1]]``.
+
+    ``None`` when any one is not plainly valid (the caller then parses each, with its precise error);
+    whatever this accepts, ``parse`` accepts with the same values (a 10-minute log's 30k detections one at
+    a time were most of its reading).
+    """
+    if not payloads or any(len(p) > MAX_PAYLOAD_BYTES for p in payloads):
+        return None
+    blob = b"[" + b",".join(payloads) + b"]"
+    # As joint_states_fast: no booleans, no quote but those of the three keys (no string, no other field).
+    if b"true" in blob or b"false" in blob or blob.count(b'"') != 6 * len(payloads):
+        return None
+    try:
+        objs = orjson.loads(blob)
+        if len(objs) != len(payloads):
+            return None
+        stamps = np.array([o["stamp"] for o in objs], dtype=float)
+        seqs = np.array([o["seq"] for o in objs])
+        lists = [o["points"] for o in objs]
+        counts = np.array([len(x) for x in lists])
+        points = np.array([q for x in lists for q in x], dtype=float)
+    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # ragged, nested, not objects
+        return None
+    if seqs.dtype != np.int64 or stamps.ndim != 1 or points.ndim != 2 or points.shape[1] != 2:
+        return None
+    if counts.min() < 2 or counts.max() > MAX_POINTS or len(points) != counts.sum():
+        return None
+    if not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0 or not np.all(np.isfinite(points)):
+        return None  # NaN (a null) fails both comparisons
+    return stamps, seqs, points, np.concatenate([[0], np.cumsum(counts)])
+
+
 def _parse_joint_state(obj: dict) -> JointState:
     # 1 kHz of these: n JSON floats (finite: NaN literals are refused by the loader, 1e999 -> inf is not)
     # skip the general checks; anything else takes them and gets their precise errors.

@@ -25,7 +25,7 @@ import weakref
 import numpy as np
 
 from eyesync.service.messages import (FlangePose, JointState, LineDetection, MessageError, Setup, TargetDetection,
-                              TargetPose, joint_states_fast)
+                              TargetPose, joint_states_fast, line_detections_fast)
 
 DEFAULT_JOINT_LIMIT = 4 * math.pi  # rad: |q| beyond two turns either way, when the Setup gives no limits
 PIXEL_MARGIN = 0.5  # of the image size: pixels farther outside the image are refused (rectified or undistorted
@@ -154,6 +154,31 @@ def accept_joint_batch(payloads: list[bytes], setup: Setup | None, n_joints: int
         return None
     clock.accepted_batch(parsed[0])
     return parsed
+
+
+def accept_line_batch(payloads: list[bytes], setup: Setup, clock: RobotClock, seen) -> list[LineDetection] | None:
+    """Parse, check and take line detections, all at once: the detections when every one is plainly valid
+    (``messages.line_detections_fast``), within the clock's stamp window and the image (``check_message``)
+    and new (``seen``: ``SeqWindow.check_batch``), then ``seen`` has taken them. ``None`` changes nothing:
+    the caller checks each, for its own verdict. The clock is the one at this call: a log's detections in
+    bulk meet joint states a bulk later than one at a time would, which only matters a day from the clock."""
+    parsed = line_detections_fast(payloads)
+    if parsed is None:
+        return None
+    stamps, seqs, points, starts = parsed
+    if clock.stamp is not None and np.any(np.abs(stamps - clock.stamp) > STAMP_WINDOW):
+        return None
+    w, h = setup.camera.width, setup.camera.height
+    mu, mv = PIXEL_MARGIN * w, PIXEL_MARGIN * h
+    u, v = points[:, 0], points[:, 1]
+    if u.min() < -mu or u.max() > w + mu or v.min() < -mv or v.max() > h + mv or not seen.check_batch(seqs, stamps):
+        return None
+    out = []
+    for i, (t, n) in enumerate(zip(stamps.tolist(), seqs.tolist())):
+        uv = points[starts[i]:starts[i + 1]].copy()  # each detection owns its points (a window may drop others)
+        uv.flags.writeable = False
+        out.append(LineDetection(t, n, uv))
+    return out
 
 
 def joint_limits(setup: Setup | None) -> tuple[np.ndarray, np.ndarray] | None:

@@ -169,3 +169,42 @@ def test_the_live_service_takes_joint_states_in_bulk_and_refuses_the_bad_ones_am
     assert set(status["rejected"]["by_reason"]) == {"duplicate", "missing_field", "wrong_length", "joint_limit"}
     logged = [r for p in sorted(tmp_path.glob("jb-*.mcap")) for r in read_log(p) if r.topic == "joint_states"]
     assert len(logged) == status["accepted"]["joint_states"] == len(stream) - len(bad)
+
+
+def test_line_detections_in_bulk_are_those_taken_one_at_a_time():
+    """A log's line detections checked 64 at a time (``Estimator.add_all`` without a per-message callback):
+    the same detections, the same refusals by reason, bad ones anywhere among them."""
+    from eyesync.service.estimator import Estimator
+    from eyesync.simdata.line import LineScenario, simulate_line
+
+    sim = simulate_line(LineScenario(seed=3, n_board_views=3, line_following=False))
+    messages = [(t, json.dumps(p).encode()) for t, _, p in sim.messages]
+    lines = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
+    good = json.loads(messages[lines[0]][1])
+    bad = [b'{"stamp": 1.0, "seq": 999999, "points": [[1, 2]]}',  # too few points
+           json.dumps({**good, "seq": 999998, "points": [[1e9, 2.0]] * 3}).encode(),  # outside the image
+           json.dumps({**good, "seq": 999997, "points": [[True, 2.0]] * 3}).encode(),  # a boolean
+           json.dumps({**good, "seq": 999996, "stamp": good["stamp"] + 1e6}).encode(),  # beyond the stamp window
+           json.dumps({**good, "seq": 999995, "points": [[1.0, 2.0, 3.0]] * 3}).encode(),  # not [u, v]
+           json.dumps({**good, "seq": 999994, "points": [[1.0, None]] * 3}).encode(),  # a null
+           json.dumps({**good, "seq": "7"}).encode(),  # a string
+           None]  # a duplicate of the one before
+    for k, b in zip(lines[5::7], bad):
+        messages[k] = ("camera/line", b if b is not None else messages[k - 1][1] if messages[k - 1][0] == "camera/line"
+                       else messages[lines[0]][1])
+    bulk, single = Estimator(), Estimator()
+    bulk.add_all(messages)
+    for topic, payload in messages:
+        single.add(topic, payload)
+    assert len(bulk.lines) == len(single.lines) > 100
+    for a, b in zip(sorted(bulk.lines, key=lambda d: d.seq), sorted(single.lines, key=lambda d: d.seq)):
+        assert (a.stamp, a.seq) == (b.stamp, b.seq)
+        np.testing.assert_array_equal(a.points, b.points)
+        assert a.points.dtype == b.points.dtype and not a.points.flags.writeable
+    assert bulk.rejections.as_dict() == single.rejections.as_dict()
+    assert single.rejections.as_dict()["total"] == len(bad)
+    # The bulk path itself took the clean runs (not one at a time throughout).
+    from eyesync.service.plausibility import accept_line_batch
+
+    clean = [messages[i][1] for i in lines[:5]]
+    assert accept_line_batch(clean, single.setup, single._clock, SeqWindow(None)) is not None  # noqa: SLF001
