@@ -47,6 +47,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threa
 
 import argparse
 import datetime as dt_module
+import itertools
 import json
 import random
 import signal
@@ -152,12 +153,14 @@ def publisher_main(args) -> int:
                 print("error: the service's subscribers did not appear within 30 s", flush=True)
                 return 2
             time.sleep(0.02)
+        stream = message_stream(records, args.sim_seconds, args.loop_start)
+        first = next(stream, None)  # a long log is parsed before its first message: seconds, not on the clock
         origin = args.origin if args.origin is not None else time.time() + 0.2
         print(f"start {origin:.6f}", flush=True)
         pubs["setup"].put(setup)  # first, also after a restart (the same Setup again is harmless)
         published["setup"] += 1
         next_counts, t_rel = time.time() + 1.0, 0.0
-        for topic, t_rel, payload in message_stream(records, args.sim_seconds, args.loop_start):
+        for topic, t_rel, payload in itertools.chain([first] if first is not None else [], stream):
             if stop.is_set():
                 break
             if topic == "setup":
@@ -269,10 +272,11 @@ def logged_messages(log_dir: Path) -> tuple[dict, list[str], int]:
 def sigma_distances(a: dict, b: dict) -> dict:
     """|a - b| in b's sigmas: X translation per axis, dt, dz, da (where both determined)."""
     out = {}
-    ta, tb = np.asarray(a["T_flange_camera"])[:3, 3], np.asarray(b["T_flange_camera"])[:3, 3]
-    s = np.asarray(b["hand_eye_sigma"]["trans"])
-    for axis, d in zip("xyz", np.abs(ta - tb) / s):
-        out[f"X_t{axis}"] = float(d)
+    if a.get("T_flange_camera") is not None and b.get("T_flange_camera") is not None and b.get("hand_eye_sigma"):
+        ta, tb = np.asarray(a["T_flange_camera"])[:3, 3], np.asarray(b["T_flange_camera"])[:3, 3]
+        s = np.asarray(b["hand_eye_sigma"]["trans"])
+        for axis, d in zip("xyz", np.abs(ta - tb) / s):
+            out[f"X_t{axis}"] = float(d)
     for name in COMPARED:
         x, y = a.get(name) or {}, b.get(name) or {}
         if x.get("value") is not None and y.get("value") is not None and y.get("sigma"):
@@ -579,11 +583,10 @@ def checks(r: dict) -> list[dict]:
         {"check": "eyesync solve of the log files: exit 0, an Estimate for each file",
          "value": {k: r["eyesync_solve"][k] for k in ("exit", "files", "estimates")},
          "pass": r["eyesync_solve"]["exit"] == 0 and r["eyesync_solve"]["estimates"] == r["eyesync_solve"]["files"]},
-        {"check": "final estimate = batch solve of all the logs (unwindowed, as eyesync solve) within 1 sigma "
-                  "(each of X, dt, dz, da)",
-         "value": d, "pass": bool(d) and max(d.values()) <= 1.0},
+        {"check": "final estimate = eyesync solve --join of the log files within 1 sigma (each of X, dt, dz, da)",
+         "value": d, "pass": bool(d) and len(d) == 6 and max(d.values()) <= 1.0},
         {"check": "final estimate = batch solve of all the logs with the service's batch window, within 1 sigma",
-         "value": dw, "pass": bool(dw) and max(dw.values()) <= 1.0},
+         "value": dw, "pass": bool(dw) and len(dw) == 6 and max(dw.values()) <= 1.0},
     ]
 
 
