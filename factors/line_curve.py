@@ -204,6 +204,23 @@ class ReferenceCurve:
         return k[:, None] + np.arange(4), X @ _BSPLINE, X[:, :3] @ (_BSPLINE_D / self.knot_spacing)
 
 
+def _filled_gaps(chain: np.ndarray, cell: float) -> np.ndarray:
+    """The chain (K, 2) with points every ``cell`` m along each step longer than two cells (a gap joined).
+
+    The spline through the chain has a knot every 10 cm: across a gap with no chain point in a knot span its
+    least-squares fit is free there and swung out (the example log's test motion and following 35-40 cm
+    apart: a 24 m reference, the batch's X 6 mm off at 200 of its sigmas, the live fold on it 13 sigma off).
+    """
+    step = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+    if not len(step) or step.max() <= 2 * cell:
+        return chain
+    out = [chain[:1]]
+    for a, b, d in zip(chain[:-1], chain[1:], step):
+        n = int(np.ceil(d / cell)) if d > 2 * cell else 1
+        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(out)
+
+
 def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int = 1,
                              smoothing: float = 1e-3, knot_m: float = 0.1) -> np.ndarray:
     """A polyline (K, 2) through a cloud of points on one open, smooth curve.
@@ -251,7 +268,7 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
             nxt = [j]
         visited[nxt[0]] = True
         chain.append(nxt[0])
-    poly = centers[chain]
+    poly = _filled_gaps(centers[chain], cell)
     if len(poly) < 4:
         raise EyesyncError("line points do not form a curve")
     # A least-squares cubic spline through the chain with knots every ``knot_m`` (10 cm: 0.0035 px left

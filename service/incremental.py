@@ -188,23 +188,23 @@ class IncrementalLine:
         self.frames = 0
         self.added_coefs = 0
         self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
-        # How far the last estimate() moved [X, dt, dz, da] from the anchor, in the anchor's own sigmas (the
-        # largest of the nine): a linearization gone stale shows here first (the live service relinearizes).
+        # How far the last estimate() moved [X, dt, dz, da] from this linearization point, in the live estimate's
+        # own sigmas (the largest of the nine): a linearization gone stale shows here first (the live service
+        # relinearizes). Not in the anchor's sigmas: in the first pass along the line each frame shrinks them
+        # x10-100, and a fold that moved dt 1.8 anchor sigmas was 20 sigmas of the batch of the same data off
+        # (benchmarks/live_fold_accuracy.py, the example's anchor at 10 line frames); the linearization error
+        # grows with the step squared, and what it must stay small against is the new, small sigma.
         self.divergence_sigma = 0.0
-        self._anchor_sigmas: np.ndarray | None = None
         # [X, dt, dz, da] of this linearization point less the anchor's (``relinearized``: a second pass)
         self.prior_offset = np.zeros(9)
         self._X0 = anchor.state.X  # the batch solution's T_flange_camera (4, 4)
+        self._coefs0 = self.coefs.copy()  # the batch solution's curve coefficients
+        self.relinearized_frames = 0  # frames the pass this one is (``relinearized``) was made to fold again
+        self._shift = 0  # index of the anchor's first curve coefficient in self.coefs (a curve continued before its start)
 
     @property
     def n_cal(self) -> int:
         return self.anchor.n_cal
-
-    def anchor_sigmas(self) -> np.ndarray:
-        """1-sigma (9,) of ``[X (tangent, rot then trans), dt, dz, da]`` at the anchor: its marginal covariance."""
-        if self._anchor_sigmas is None:
-            self._anchor_sigmas = np.sqrt(np.maximum(np.diag(covariance(self.anchor.info, pseudo=True))[:9], 1e-300))
-        return self._anchor_sigmas
 
     def fold(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold:
         """Linearize ``dets`` at the anchor and add them. ``joints`` must cover each ``stamp + dt``."""
@@ -361,26 +361,47 @@ class IncrementalLine:
             info[c:, c:] += D.T @ D / cfg.smoothness_sigma**2
             eta[c:] -= D.T @ (D @ w) / cfg.smoothness_sigma**2
         self.info, self.H, self.eta, self.coefs, self.curve = info, H, eta, w, curve
+        self._shift += shift
         if shift and len(self._s_last):
             self._s_last = self._s_last + shift * curve.knot_spacing
 
     def relinearized(self) -> "IncrementalLine":
-        """An empty copy linearized at this one's estimate of X, dt, dz, da: fold the same frames into it again
-        for a second Gauss-Newton pass (the live service does when the estimate has moved far from the anchor).
+        """An empty copy linearized at this one's estimate: fold the same frames into it again for another
+        Gauss-Newton pass (the live service does when the estimate has moved far from its linearization point).
 
-        The anchor's prior information stays centred on the anchor (its gradient at the new point, ``-info d``,
-        starts the new right-hand side); the curve coefficients stay linearized at the anchor's (the line
-        rows are nearly linear in them) and a curve continued live is continued again by the frames.
+        X, dt, dz, da and the anchor's curve coefficients move to the estimate; the anchor's prior information
+        stays centred on the anchor (its gradient at the new point, ``-info d``, starts the new right-hand
+        side); a curve continued live is continued again by the frames. The coefficients must move with the
+        rest: held at the anchor's, repeated passes on the example's first pass along the line ran away
+        (dt 0.9 ms, dz -0.044 for 10 ms and 0.040) instead of converging, as dz rescales the points they fit.
         """
-        d = self.prior_offset + (self.step()[:9] if self.frames else 0.0)  # from the batch solution
+        dx = self.step() if self.frames else np.zeros(len(self.eta))
+        d = self.prior_offset + dx[:9]  # from the batch solution
+        c, K0 = self.n_cal, len(self._coefs0)
+        w = (self.coefs + dx[c:])[self._shift:self._shift + K0]  # the anchor's coefficients at the estimate
         st = self.anchor.state
         dt0, dz0, da0 = np.array([st.dt, st.dz, st.da]) - self.prior_offset[6:9]
         state = dataclasses.replace(st, X=gtsam.Pose3(self._X0).retract(d[:6]).matrix(), dt=float(dt0 + d[6]),
-                                    dz=float(dz0 + d[7]), da=float(da0 + d[8]))
+                                    dz=float(dz0 + d[7]), da=float(da0 + d[8]), coefs=w)
         new = IncrementalLine(dataclasses.replace(self.anchor, state=state))
-        new.prior_offset, new._X0, new._anchor_sigmas = d, self._X0, self.anchor_sigmas()
-        new.eta = -new.info[:, :9] @ d
+        new.prior_offset, new._X0, new._coefs0 = d, self._X0, self._coefs0
+        new.relinearized_frames = self.frames
+        offset = np.zeros(len(new.info))
+        offset[:9], offset[c:] = d, w - self._coefs0
+        new.eta = -new.info @ offset
         return new
+
+    def relinearization_due(self, threshold_sigma: float) -> bool:
+        """Whether another pass (``relinearized``) is due: the last estimate moved more than ``threshold_sigma``
+        from this linearization point, and half as many frames again have come since this pass was made
+        (each pass folds all of them again: at most ~3 folds a frame while it lasts, however long).
+
+        Gauss-Newton from an anchor far from what the new frames say needs a few passes: on the example's first
+        pass along the line (anchor 16 ms off in dt, batch sigma of the same data 18 us) one pass per 0.5 s left
+        the estimate 63 sigma off, one per frame converged within 9 frames.
+        """
+        return (self.frames > 0 and self.divergence_sigma > threshold_sigma
+                and self.frames >= 1.5 * self.relinearized_frames)
 
     def names(self) -> list[str]:
         """One name per unknown of the live system (``"X[2]"``, ``"dz"``, ``"coefs[17]"``), for its errors."""
@@ -414,7 +435,7 @@ class IncrementalLine:
         if self.frames == 0:
             return est
         dx, cov = self.step_and_covariance(9)
-        self.divergence_sigma = float(np.max(np.abs(self.prior_offset + dx[:9]) / self.anchor_sigmas()))
+        self.divergence_sigma = float(np.max(np.abs(dx[:9]) / np.sqrt(np.maximum(np.diag(cov)[:9], 1e-300))))
         X = gtsam.Pose3(self.anchor.state.X).retract(dx[:6])
         if est.get("T_flange_camera") is not None:
             C = hand_eye_covariance_flange(X, cov[:6, :6])

@@ -2,13 +2,16 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from eyesync.service.estimator import Estimator, EstimatorConfig
-from eyesync.service.incremental import IncrementalLine
+from eyesync.service.frame_ledger import used_by_batch
+from eyesync.service.incremental import IncrementalLine, refold_at
 from eyesync.service.joint_buffer import JointWindow, SeqWindow
+from eyesync.service.log import read_log
 from eyesync.service.messages import parse
 from eyesync.simdata.line import LineScenario, simulate_line
 
@@ -263,3 +266,82 @@ def test_an_undetermined_live_system_names_its_free_unknowns(three_quarters):
     assert err.value.undetermined == ("dz",)
     assert live.names()[:9] == ["X[0]", "X[1]", "X[2]", "X[3]", "X[4]", "X[5]", "dt", "dz", "da"]
     assert live.names()[-1] == f"coefs[{live.curve.n_coefficients - 1}]"
+
+
+# --- the live fold against the batch of the same data on the example log (benchmarks/live_fold_accuracy.py) ---
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "three_phases.mcap"
+
+
+@pytest.fixture(scope="module")
+def example_messages():
+    if not EXAMPLE.exists():
+        pytest.skip(f"{EXAMPLE} is absent (the example logs beside the repository)")
+    return [(r.topic, r.data) for r in read_log(EXAMPLE) if r.topic != "estimate"]
+
+
+def _solved(messages):
+    """``Estimator`` of ``messages`` solved, its Estimate, and its accepted line frames with their index."""
+    est, lines = Estimator(), []
+
+    def on_message(i, topic, accepted):
+        if accepted and topic == "camera/line":
+            lines.append((i, est.lines[-1]))
+
+    est.add_all(messages, on_message)
+    return est, est.solve(), lines
+
+
+def _live_vs_batch(messages, cut: int, n: int, watched: bool):
+    """The batch before line frame ``cut`` as the anchor, the next ``n`` frames folded one at a time as the live
+    service does (``watched``: with its further Gauss-Newton passes when due); the live estimate's distance from
+    the batch of the same data, in that batch's sigmas (X translation per axis, dt, dz, da)."""
+    line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
+    est, anchor_est, _ = _solved(messages[:line_at[cut]])
+    anchor = est.last_line_anchor
+    # Up to the joint state that makes the n-th frame ready (JOINTS_AFTER samples past stamp + dt)
+    ready = parse(*messages[line_at[cut + n - 1]]).stamp + anchor.state.dt + 0.04
+    m = next(i for i in range(line_at[cut + n - 1], len(messages))
+             if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
+    same_est, same, lines = _solved(messages[:m])
+    frames = [f for f in lines if not used_by_batch(f[0], f[1].stamp, n_messages=line_at[cut],
+                                                     stamp_limit=anchor.stamp_limit)]
+    joints = (same_est.joints.stamps, same_est.joints.positions)
+    live, folded = IncrementalLine(anchor), []
+    for f in frames:
+        live, done = refold_at(live.anchor, [f], joints, live)
+        folded += done
+        live.estimate(anchor_est)
+        if watched and live.relinearization_due(3.0):
+            again = live.relinearized()
+            for g in frames:
+                if g[0] in folded:
+                    again, _ = refold_at(again.anchor, [g], joints, again)
+            live = again
+    got = live.estimate(anchor_est)
+    d = {f"X_t{a}": abs(x - y) / s for a, x, y, s in zip("xyz", np.asarray(got["T_flange_camera"])[:3, 3],
+                                                        np.asarray(same["T_flange_camera"])[:3, 3],
+                                                        same["hand_eye_sigma"]["trans"])}
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        if got[name]["value"] is not None and same[name]["value"] is not None:
+            d[name] = abs(got[name]["value"] - same[name]["value"]) / same[name]["sigma"]
+    return d, live, anchor
+
+
+def test_live_fold_where_the_following_joins_the_test_motion_stays_with_the_batch(example_messages):
+    # The following starts 40 cm from the test motion and runs towards it. The batch reference joined the two
+    # pieces with a spline free across the gap (no chain point in its knot spans): 24 m long at 160 frames,
+    # and at 162 frames 0.90 m, where the live fold on it went 13 sigma off in X in 42 frames.
+    d, live, anchor = _live_vs_batch(example_messages, 162, 42, watched=False)
+    assert anchor.system.curve.length < 0.6, anchor.system.curve.length  # the line seen so far: 0.56 m
+    assert live.frames >= 40
+    assert max(d.values()) < 3.0, d
+
+
+def test_further_gauss_newton_passes_follow_the_first_pass_along_the_line(example_messages):
+    # An anchor of 15 test-motion frames: dt 15.6 ms off (its sigma 2.8 ms); the batch of 20 frames more has a
+    # sigma of 18 us. One linear fold stays 14 sigma away, a pass every 0.5 s with the coefficients held at the
+    # anchor's 63 sigma; passes when due, the coefficients moving with the rest, reach it.
+    d, live, _ = _live_vs_batch(example_messages, 15, 20, watched=True)
+    assert live.relinearized_frames > 0  # at least one further pass
+    assert max(d.values()) < 3.0, d

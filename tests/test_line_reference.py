@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from eyesync.factors.line_curve import ReferenceCurve
+from eyesync.factors.line_curve import ReferenceCurve, order_points_along_curve
 from eyesync.service.estimator import Estimator
 from eyesync.service.line_problem import extended_past_points
 from eyesync.simdata.line import LineScenario, simulate_line
@@ -47,3 +47,22 @@ def test_da_from_a_test_motion_alone_is_unbiased_noise_free():
     # Before the reference covered every point: 1.43 mrad off (28 of its sigmas); now ~0.05 mrad.
     assert abs(da["value"] - sim.truth["rotation_error"]) < 0.4e-3, da
     assert abs(da["value"] - sim.truth["rotation_error"]) < 5 * da["sigma"], da
+
+
+def test_a_line_seen_in_two_pieces_far_apart_is_joined_straight():
+    # The test motion in one place, the following starting 40 cm away (the example log): the spline through the
+    # chain had knot spans without a point across the gap, and its fit was free there (NaN here; a 24 m
+    # reference on the example).
+    rng = np.random.default_rng(0)
+    s = np.concatenate([rng.uniform(0.0, 0.1, 2000), rng.uniform(0.5, 0.6, 2000)])
+    p = np.column_stack([s, s**2]) + rng.normal(0.0, 2e-4, (len(s), 2))  # curvature 2 /m
+    poly = order_points_along_curve(p)
+    assert np.isfinite(poly).all()
+    length = np.linalg.norm(np.diff(poly, axis=0), axis=1).sum()
+    arc = np.trapezoid(np.sqrt(1.0 + (2.0 * np.linspace(0, 0.6, 601)) ** 2), dx=1e-3)
+    assert np.linalg.norm(poly[-1] - poly[0]) - 0.01 < length < arc + 0.01, (length, arc)
+    # and through both pieces: every point within a few mm of the polyline's vertices (0.25 mm apart; the 10-cm
+    # spline rounds the kinks where the straight join meets a piece by 2-3 mm, as before with smaller gaps: the
+    # offsets absorb that)
+    near = np.min(np.linalg.norm(p[::50, None, :] - poly[None, :, :], axis=2), axis=1)
+    assert near.max() < 4e-3, near.max()

@@ -93,7 +93,7 @@ def test_live_estimates_stay_near_the_batch_answer_of_the_same_data(tmp_path):
             published.append((time.time_ns(), json.loads(sample.payload.to_bytes())))
 
     cfg = ServiceConfig(robot=ROBOT, zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path,
-                        relinearize_live=os.environ.get("EYESYNC_TEST_RELINEARIZE_LIVE") == "1")
+                        relinearize_live=os.environ.get("EYESYNC_TEST_RELINEARIZE_LIVE", "1") == "1")  # the default
     with EyesyncService(cfg) as service, zenoh.open(ZenohOptions(connect=[endpoint]).config()) as s:
         s.declare_subscriber(key("eyesync", ROBOT, "estimate"), on_estimate)
         time.sleep(0.3)
