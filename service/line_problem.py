@@ -282,25 +282,37 @@ _HALF_WINDOW, _DEGREE = 5, 3  # factors.exposure.smooth_joints' defaults, which 
 
 def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, joints, X: np.ndarray, dt: float,
                           theta: np.ndarray, skew: float, plane: PlaneFrame, outlier_px: float) -> LinePoints:
-    """``_line_points`` of a DH robot's frames in one call of ``factors.kernels.fold.frame_points``."""
-    from eyesync.factors.kernels import fold as kernel, writable
+    """``_line_points`` of a DH robot's frames as four kernel calls: the outliers, the exposure fit, FK with
+    its Jacobian, and ``factors.kernels.fold.frame_points`` (the numpy around them was ~0.2 ms a frame)."""
+    from eyesync.factors.kernels import I8, exposure, fold as kernel, outliers, writable
 
     if len(dets) == 1:
-        pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=np.int64)
+        pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=I8)
         stamps = np.array([dets[0].stamp])
     else:
         pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
-        counts = np.array([len(d.points) for d in dets], dtype=np.int64)
+        counts = np.array([len(d.points) for d in dets], dtype=I8)
         stamps = np.array([d.stamp for d in dets])
-    dh, T_last, joint_cols = dh_arrays(robot)
-    ok, bad, rays, image, p, R, cc, depth, *flange = kernel.frame_points(
-        pix, counts, stamps, float(dt), writable(theta), float(skew), float(outlier_px), writable(joints[0]),
-        writable(joints[1]), _HALF_WINDOW, _DEGREE, dh, bool(robot.modified), T_last, joint_cols,
-        np.array(params, dtype=np.int64), writable(c) if c is not None else np.zeros(len(params)), writable(X),
-        writable(plane.normal), float(plane.offset))
-    if not ok:
+    # Gross outliers first (image_outliers' defaults: a robust cubic, 6 iterations, 2 px Cauchy scale)
+    starts = np.concatenate([[0], np.cumsum(counts[:-1])]) if len(dets) > 1 else np.zeros(1, dtype=I8)
+    bad = outliers.image_outliers(pix[:, 0].copy(), pix[:, 1].copy(), starts, counts, float(outlier_px), 3, 6, 2.0)
+    # The exposure fit's windows (factors.exposure.smooth_joints) and the flange poses there
+    js, jq = writable(joints[0]), writable(joints[1])
+    t, n = stamps + dt, 2 * _HALF_WINDOW
+    inside, first = kernel.exposure_windows(js, t, _HALF_WINDOW, n)
+    if not inside:
         raise EyesyncError("an exposure time lies outside the joint states received")
-    return LinePoints(rays, image, stamps, p, R, cc, depth, bad, tuple(flange))
+    q, qdot, _, w = exposure.smooth_fit(js, jq, t, first, n, _DEGREE, _HALF_WINDOW)
+    dh, T_last, joint_cols = dh_arrays(robot)
+    if c is not None and len(params):  # the corrections, as exposure_flange_poses adds them
+        delta = np.zeros(robot.n_params)
+        delta[list(params)] = c
+        dh = dh + delta.reshape(-1, 4)
+    T, J = exposure.dh_jacobian_batch(dh, q, robot.modified, T_last)
+    image, rays, p, R, cc, depth, V, J_c, J_q, w2 = kernel.frame_points(
+        pix, counts, bad, writable(theta), float(skew), T, J, qdot, w, joint_cols, np.array(params, dtype=I8),
+        writable(X), writable(plane.normal), float(plane.offset))
+    return LinePoints(rays, image, stamps, p, R, cc, depth, bad, (T, V, J_c, J_q, w2))
 
 
 def line_images_from(pts: LinePoints, plane: PlaneFrame, curve: ReferenceCurve, theta: np.ndarray, skew: float,

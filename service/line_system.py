@@ -31,11 +31,11 @@ from eyesync.factors.line_factor import LineImages, line_residuals
 # Up to this many images per evaluation chunk, the coefficient blocks of the Woodbury correction are
 # added image by image as slices (a live fold: ~0.1 ms less than the scatter by bincount it replaces).
 _SLICE_IMAGES = 8
-# A fold's first evaluation of this many images at most runs as one fused kernel (``_evaluate_frames``): the
+# A fold's first evaluation of this many images at most runs as three kernel calls (``_evaluate_frames``): the
 # live path (one frame, or a refold's dozen). A batch solve's evaluations keep the path they always had (in
 # chunks of 2000 images the calls around the kernels cost nothing).
 _FUSED_IMAGES = 16
-_NO_DRAYS, _NO_DTHETA = np.zeros((0, 2, 0)), np.zeros(0)  # intrinsics held: no ray columns
+_NO_DRAYS = np.zeros((0, 2, 0))  # intrinsics held: no ray columns
 
 @dataclass
 class LineState:
@@ -144,37 +144,48 @@ class LineSystem:
         return out
 
     def _evaluate_frames(self, st: LineState, flange: tuple | None) -> LineNormal:
-        """``evaluate`` of one chunk at its first evaluation (a live fold: foot points seeded), in one kernel call.
-
-        ``factors.kernels.fold.frame_normal`` is ``line_residuals`` and ``_accumulate`` fused, the cameras and
-        adjoints computed inside: a frame's ~60 small numpy calls around the two kernels were most of its cost.
-        It keeps what the next evaluations hold fixed (foot points, joint noise, robust weights) as they do.
+        """``evaluate`` of one chunk at its first evaluation (a live fold: foot points seeded) as three kernel
+        calls: ``factors.kernels.fold.frame_cameras`` (the cameras, adjoints and image starts), ``line_eval``
+        and ``accumulate``, without the ~60 small numpy calls ``line_residuals`` and ``_accumulate`` make
+        around them. It keeps what the next evaluations hold fixed (foot points, joint noise, robust weights)
+        as they do.
         """
-        from eyesync.factors.kernels import I8, fold as kernel, writable
-        from eyesync.factors.kernels.line import ROBUST_CODES
+        from eyesync.factors.kernels import I8, fold, line, normal, writable
 
-        if self.robust not in ROBUST_CODES:
-            raise EyesyncError(f"robust kind must be one of {tuple(ROBUST_CODES)}, got {self.robust!r}")
+        if self.robust not in line.ROBUST_CODES:
+            raise EyesyncError(f"robust kind must be one of {tuple(line.ROBUST_CODES)}, got {self.robust!r}")
         imgs, curve, plane = self.images, self.curve, self.plane
         if flange is None:
             flange = exposure_flange_poses(self.robot, self.joints[0], self.joints[1], imgs.stamps + st.dt,
                                            self.params, st.c)
         _, V, J_c, J_q, w2 = (writable(x) for x in flange)
-        if st.theta is not None and imgs.drays_dtheta is not None:  # the rays follow the intrinsics
-            drays, dtheta = writable(imgs.drays_dtheta), writable(np.asarray(st.theta) - imgs.theta0)
-            fx, fx0 = float(st.theta[0]), float(imgs.theta0[0])
-        else:
-            drays, dtheta, fx, fx0 = _NO_DRAYS, _NO_DTHETA, 1.0, 1.0
-        chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w, s, de_bf, rw = kernel.frame_normal(
-            writable(st.X), float(st.da), writable(flange[0]), V, J_c, J_q, w2, writable(imgs.image, I8),
-            writable(imgs.rays), writable(imgs.k_px), writable(imgs.height0), writable(plane.normal),
-            float(plane.offset), writable(plane.E), 1.0 + float(st.dz), writable(curve.xy), writable(curve.s),
+        image = writable(imgs.image, I8)
+        T_cam, ad_inv_xr, ad_rz, starts = fold.frame_cameras(writable(st.X), float(st.da), writable(flange[0]), image)
+        rays, k_px = writable(imgs.rays), writable(imgs.k_px)
+        with_theta = st.theta is not None and imgs.drays_dtheta is not None
+        drays, n_th = _NO_DRAYS, 0
+        if with_theta:  # the rays follow the intrinsics to first order, the px per metre the focal length
+            drays, n_th = writable(imgs.drays_dtheta), imgs.drays_dtheta.shape[2]
+            rays = rays.copy()
+            rays[:, :2] += imgs.drays_dtheta @ (np.asarray(st.theta) - imgs.theta0)
+            k_px = k_px * (st.theta[0] / imgs.theta0[0])
+        e, rw, s, J_cal, idx, J_coef, de_bf = line.line_eval(
+            T_cam, image, rays, k_px, writable(imgs.height0), writable(plane.normal), float(plane.offset),
+            writable(plane.E), 1.0 + float(st.dz), writable(curve.xy), writable(curve.s),
             writable(curve.seg_tangent), float(curve.knot_spacing), int(curve.n_coefficients), _BSPLINE, _BSPLINE_D,
-            writable(st.coefs), writable(self._s_cache[0]), float(self.pixel_sigma), ROBUST_CODES[self.robust],
-            float(self.robust_k), float(self.joint_sigma), drays, dtheta, fx, fx0)
+            writable(st.coefs), writable(self._s_cache[0]), float(self.pixel_sigma), line.ROBUST_CODES[self.robust],
+            float(self.robust_k), True, ad_inv_xr, ad_rz, V, J_c, drays, n_th)
+        C, K = J_cal.shape[1], curve.n_coefficients
+        if with_theta:
+            J_cal[:, C - n_th] += e / st.theta[0]  # d rho / d fx
+        out = LineNormal(0.0, np.zeros((C, C)), np.zeros((C, K)), np.zeros((K, K)), np.zeros(C), np.zeros(K))
+        out.chi2 = normal.accumulate(rw / self.pixel_sigma**2, e, starts, J_cal, idx, J_coef, de_bf, J_q, w2,
+                                     float(self.joint_sigma), True, out.H_cal, out.H_cal_w, out.H_w, out.eta_cal,
+                                     out.eta_w)
+        normal.symmetrize_lower(out.H_cal)
         self._s_cache[0] = s
         self._noise[0] = (de_bf, J_q, w2, rw)
-        return LineNormal(chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w)
+        return out
 
     def _accumulate(self, imgs: LineImages, ev, noise: tuple, out: LineNormal, jacobians: bool, K: int) -> None:
         """Add one chunk's ``chi2`` (and blocks) to ``out``: ``factors.kernels.normal`` or its numpy reference."""

@@ -1,23 +1,26 @@
 """A live frame's fold as a few compiled calls: its points on the plane, their foot points, its normal equations.
 
-A 30-point line frame folded live (``service.incremental.IncrementalLine.fold``) cost ~1 ms in ~200
-small numpy calls, the arithmetic itself a few microseconds. The references, kept and tested against
-these to 1e-10 (tests/test_fold_kernels.py):
+A 30-point line frame folded live (``service.incremental.IncrementalLine.fold``) cost ~0.7 ms in ~200
+small numpy calls, the arithmetic itself a few microseconds. These kernels, with those of ``outliers``,
+``exposure``, ``line`` and ``normal`` called directly (no numpy around them), make it a few calls. The
+references, kept and tested against these to 1e-10 (tests/test_fold_kernels.py):
 
-- ``frame_points``: ``service.line_problem._line_points`` (gross outliers, undistortion, the flange
-  poses at exposure, the rays met with the nominal plane) for a DH robot;
+- ``frame_points``: ``service.line_problem._line_points`` after the outliers and the exposure fit (the
+  flange poses' columns, undistortion, the rays met with the nominal plane) for a DH robot, and
+  ``exposure_windows``: ``factors.exposure.smooth_joints``' sample windows;
 - ``undistort_points``: ``factors.camera.undistort`` (OpenCV's iterative inverse, same iteration), and
   ``undistort_jacobian``: ``factors.camera.undistort_jacobian`` (the rays' derivative when the intrinsics
   are refined);
 - ``curve_foot``: ``factors.line_curve.ReferenceCurve.foot`` from known arc lengths;
 - ``pixels_per_metre``: ``service.line_problem._pixels_per_metre``;
-- ``frame_normal``: ``service.line_system.LineSystem.evaluate`` on one chunk at its first evaluation
-  (``factors.line_factor.line_residuals`` and the accumulation, with ``X Rz(da)``, the cameras and the
-  adjoints they need computed here).
+- ``frame_cameras``: what ``factors.line_factor.line_residuals`` and ``LineSystem._accumulate`` compute in
+  numpy around their kernels (``X Rz(da)``, the cameras, two adjoints, each image's first point).
 
-These call the kernels of ``line``, ``normal``, ``exposure``, ``dh`` and ``outliers``, which numba compiles
-into them: its on-disk cache checks only this file's time stamp, so after an edit there the cached code
-here is stale until this file changes too (or ``__pycache__`` is cleared; CI starts without a cache).
+Why not one kernel each for the points and the normal equations (tried): a kernel that calls another
+file's kernels links their code and optimizes it again, ~7-8 s of CPU more per fused kernel on a fresh
+cache (the suite starts from one), for ~20 us a fold. And numba's disk cache checks only the source file
+of the function compiled: ``curve_foot`` calls ``line._foot`` (a few lines), so after an edit there its
+cached code is stale until this file changes too (or ``__pycache__`` is cleared).
 """
 
 from __future__ import annotations
@@ -25,10 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from eyesync.factors.kernels.exposure import dh_jacobian_batch, smooth_fit
-from eyesync.factors.kernels.line import _foot, line_eval
-from eyesync.factors.kernels.normal import accumulate, symmetrize_lower
-from eyesync.factors.kernels.outliers import image_outliers
+from eyesync.factors.kernels.line import _foot
 
 
 @njit(cache=True)
@@ -122,46 +122,35 @@ def undistort_jacobian(theta, skew, rays):
 
 
 @njit(cache=True)
-def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_stamps, joint_positions,
-                 half_window, degree, dh, modified, T_last, joint_cols, param_cols, c, X, normal, offset):
-    """Line points of images reconstructed on the nominal plane (dz = da = 0): ``_line_points``'s outputs.
-
-    ``pix`` (P0, 2) the images' pixels in order, ``counts`` (M,) per image, ``cam_stamps`` (M,); the joint
-    states ``joint_stamps`` (K,) (K >= 2 ``half_window``), ``joint_positions`` (K, n); a DH robot ``dh``
-    (n, 4) with corrections ``c`` (m,) at ``param_cols`` (also ``J_c``'s columns; zeros: uncorrected),
-    ``joint_cols`` (n,) its zero-offset columns. Returns ``ok`` (False: an exposure time lies outside the
-    joint states), ``bad`` (P0,), ``rays`` (P, 3), ``image`` (P,), ``p`` (P, 3), ``R`` (P, 3, 3), ``cc``
-    (P, 3), ``depth`` (P,) and the flange poses ``T`` (M, 4, 4), ``V`` (M, 6), ``J_c`` (M, 6, m), ``J_q``
-    (M, 6, n), ``w2`` (M,).
-    """
-    M, P0 = counts.shape[0], pix.shape[0]
-    K, n = joint_stamps.shape[0], 2 * half_window
-    starts = np.empty(M, dtype=np.int64)
-    acc = 0
-    for m in range(M):
-        starts[m] = acc
-        acc += counts[m]
-    # The exposure times' sample windows (factors.exposure.smooth_joints)
-    t = cam_stamps + dt
+def exposure_windows(stamps, t, half_window, n):
+    """``factors.exposure.smooth_joints``' windows: whether every time ``t`` (M,) lies inside the sorted
+    ``stamps`` (K,), and the first sample (M,) of each ``n``-sample window (numpy's reductions on one
+    frame's arrays cost ~15 us)."""
+    K, M = stamps.shape[0], t.shape[0]
     first = np.empty(M, dtype=np.int64)
     ok = True
     for m in range(M):
-        k = np.searchsorted(joint_stamps, t[m], side="right") - 1
-        if k < 0 or t[m] > joint_stamps[K - 1]:
+        k = np.searchsorted(stamps, t[m], side="right") - 1
+        if k < 0 or t[m] > stamps[K - 1]:
             ok = False
         first[m] = min(max(k - half_window + 1, 0), K - n)
-    bad = image_outliers(pix[:, 0].copy(), pix[:, 1].copy(), starts, counts, outlier_px, 3, 6, 2.0)
-    empty3 = np.zeros((0, 3))
-    if not ok:
-        return (False, bad, empty3, np.zeros(0, dtype=np.int64), empty3, np.zeros((0, 3, 3)), empty3, np.zeros(0),
-                np.zeros((0, 4, 4)), np.zeros((0, 6)), np.zeros((0, 6, 0)), np.zeros((0, 6, 0)), np.zeros(0))
-    q, qdot, _, w = smooth_fit(joint_stamps, joint_positions, t, first, n, degree, half_window)
-    dhc = dh.copy()
-    nc = param_cols.shape[0]
-    for j in range(nc):
-        dhc[param_cols[j] // 4, param_cols[j] % 4] += c[j]
-    T, J = dh_jacobian_batch(dhc, q, modified, T_last)
-    nq = joint_cols.shape[0]
+    return ok, first
+
+
+@njit(cache=True)
+def frame_points(pix, counts, bad, theta, skew, T, J, qdot, w, joint_cols, param_cols, X, normal, offset):
+    """``_line_points``'s outputs from its images' pixels, outliers and exposure fit (dz = da = 0).
+
+    ``pix`` (P0, 2) the images' pixels in order, ``counts`` (M,) per image, ``bad`` (P0,) their gross
+    outliers (``kernels.outliers.image_outliers``); ``T`` (M, 4, 4) and ``J`` (M, 6, 4 n) the flange poses
+    and DH Jacobians at the fitted angles (``kernels.exposure.dh_jacobian_batch``), ``qdot`` (M, n) the
+    rates and ``w`` (M, k) the value weights of the fit (``kernels.exposure.smooth_fit``); ``joint_cols``
+    (n,) and ``param_cols`` (m,) the columns of ``J`` that are the joints and the corrections. Returns
+    ``image`` (P,), ``rays`` (P, 3), ``p`` (P, 3), ``R`` (P, 3, 3), ``cc`` (P, 3), ``depth`` (P,) and the
+    rest of ``exposure_flange_poses``: ``V`` (M, 6), ``J_c`` (M, 6, m), ``J_q`` (M, 6, n), ``w2`` (M,).
+    """
+    M, P0 = counts.shape[0], pix.shape[0]
+    nq, nc, nw = joint_cols.shape[0], param_cols.shape[0], w.shape[1]
     J_q = np.empty((M, 6, nq))
     J_c = np.empty((M, 6, nc))
     V = np.zeros((M, 6))
@@ -173,7 +162,7 @@ def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_sta
                 V[m, i] += J_q[m, i, j] * qdot[m, j]
             for j in range(nc):
                 J_c[m, i, j] = J[m, i, param_cols[j]]
-        for j in range(n):
+        for j in range(nw):
             w2[m] += w[m, j] * w[m, j]
     # The points kept, undistorted, met with the plane from their image's camera T X
     P = 0
@@ -183,14 +172,15 @@ def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_sta
     image = np.empty(P, dtype=np.int64)
     u = np.empty(P)
     v = np.empty(P)
-    j = 0
+    j, a = 0, 0
     for m in range(M):
-        for p in range(starts[m], starts[m] + counts[m]):
+        for p in range(a, a + counts[m]):
             if not bad[p]:
                 image[j] = m
                 u[j] = pix[p, 0]
                 v[j] = pix[p, 1]
                 j += 1
+        a += counts[m]
     dist = np.zeros(5)
     for i in range(min(theta.shape[0] - 4, 5)):
         dist[i] = theta[4 + i]
@@ -224,19 +214,7 @@ def frame_points(pix, counts, cam_stamps, dt, theta, skew, outlier_px, joint_sta
             p_out[p, i] = cc[p, i] + lam * d[i]
             dep += (p_out[p, i] - cc[p, i]) * T_cam[m, i, 2]
         depth[p] = dep
-    return True, bad, rays, image, p_out, R, cc, depth, T, V, J_c, J_q, w2
-
-
-@njit(cache=True)
-def to_2d(p, normal, offset, E):
-    """``PlaneFrame.to_2d``: in-plane coordinates (N, 2) of points (N, 3)."""
-    N = p.shape[0]
-    out = np.empty((N, 2))
-    for i in range(N):
-        q0, q1, q2 = p[i, 0] - normal[0] * offset, p[i, 1] - normal[1] * offset, p[i, 2] - normal[2] * offset
-        out[i, 0] = q0 * E[0, 0] + q1 * E[1, 0] + q2 * E[2, 0]
-        out[i, 1] = q0 * E[0, 1] + q1 * E[1, 1] + q2 * E[2, 1]
-    return out
+    return image, rays, p_out, R, cc, depth, V, J_c, J_q, w2
 
 
 @njit(cache=True)
@@ -295,19 +273,11 @@ def _adjoint(R, t):
 
 
 @njit(cache=True)
-def frame_normal(X, da, T_bf, V, J_c, J_q, w2, image, rays, k_px, height0, normal, offset, E, scale, xy, s_vert,
-                 seg_t, knot_spacing, n_coef, bs, bsd, coefs, s_guess, pixel_sigma, robust, robust_k, joint_sigma,
-                 drays, dtheta, fx, fx0):
-    """The images' ``chi2`` and normal-equation blocks (``LineNormal``) at ``X`` (4, 4), ``da``, ``scale = 1 + dz``.
-
-    ``T_bf``, ``V``, ``J_c``, ``J_q``, ``w2``: the images' flange poses at exposure (``exposure_flange_poses``);
-    ``drays`` (P, 2, n_theta) and ``dtheta = theta - theta0`` move the rays with the intrinsics (n_theta = 0:
-    held), ``fx``/``fx0`` their focal lengths. Returns ``chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w`` and, for
-    the next evaluations, ``s`` (P,), ``de_bf`` (P, 6) and the robust weights (P,).
-    """
-    P, M = image.shape[0], T_bf.shape[0]
-    n_th = dtheta.shape[0]
-    # X Rz(da), the cameras T_bf X Rz(da), Ad((X Rz)^-1) and Ad(Rz(-da))
+def frame_cameras(X, da, T_bf, image):
+    """The cameras ``T_bf X Rz(da)`` (M, 4, 4) of images with flange poses ``T_bf`` (M, 4, 4), ``X`` (4, 4)
+    ``T_flange_camera``; ``Ad((X Rz(da))^-1)`` and ``Ad(Rz(-da))`` (6, 6); the first point of each image and
+    the point count, ``starts`` (M + 1,), of points ``image`` (P,) sorted by image."""
+    M, P = T_bf.shape[0], image.shape[0]
     ca, sa = np.cos(da), np.sin(da)
     XR = X.copy()
     for i in range(4):
@@ -326,37 +296,11 @@ def frame_normal(X, da, T_bf, V, J_c, J_q, w2, image, rays, k_px, height0, norma
     ti = np.zeros(3)
     for i in range(3):
         ti[i] = -(Rt[i, 0] * XR[0, 3] + Rt[i, 1] * XR[1, 3] + Rt[i, 2] * XR[2, 3])
-    ad_inv_xr = _adjoint(Rt, ti)
     Rz = np.eye(3)
     Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1] = ca, sa, -sa, ca  # Rz(-da)
-    ad_rz = _adjoint(Rz, np.zeros(3))
-    r = rays
-    kp = k_px
-    if n_th:  # the rays follow the intrinsics to first order, the px per metre the focal length
-        r = rays.copy()
-        kp = k_px * (fx / fx0)
-        for p in range(P):
-            for a in range(2):
-                acc = 0.0
-                for c in range(n_th):
-                    acc += drays[p, a, c] * dtheta[c]
-                r[p, a] += acc
-    e, rw, s, J_cal, idx, J_coef, de_bf = line_eval(
-        T_cam, image, r, kp, height0, normal, offset, E, scale, xy, s_vert, seg_t, knot_spacing, n_coef, bs, bsd,
-        coefs, s_guess, pixel_sigma, robust, robust_k, True, ad_inv_xr, ad_rz, V, J_c, drays, n_th)
-    C = J_cal.shape[1]
-    if n_th:
-        for p in range(P):
-            J_cal[p, C - n_th] += e[p] / fx  # d rho / d fx
-    lam = rw / pixel_sigma**2
     starts = np.zeros(M + 1, dtype=np.int64)
     for p in range(P):
         starts[image[p] + 1] += 1
     for m in range(M):
         starts[m + 1] += starts[m]
-    H_cal, H_cal_w, H_w = np.zeros((C, C)), np.zeros((C, n_coef)), np.zeros((n_coef, n_coef))
-    eta_cal, eta_w = np.zeros(C), np.zeros(n_coef)
-    chi2 = accumulate(lam, e, starts, J_cal, idx, J_coef, de_bf, J_q, w2, joint_sigma, True,
-                      H_cal, H_cal_w, H_w, eta_cal, eta_w)
-    symmetrize_lower(H_cal)
-    return chi2, H_cal, H_cal_w, H_w, eta_cal, eta_w, s, de_bf, rw
+    return T_cam, _adjoint(Rt, ti), _adjoint(Rz, np.zeros(3)), starts
