@@ -34,7 +34,7 @@ _SLICE_IMAGES = 8
 # A fold's first evaluation of this many images at most runs as three kernel calls (``_evaluate_frames``): the
 # live path (one frame, or a refold's dozen). A batch solve's evaluations keep the path they always had (in
 # chunks of 2000 images the calls around the kernels cost nothing).
-_FUSED_IMAGES = 16
+_FRAME_IMAGES = 16
 _NO_DRAYS = np.zeros((0, 2, 0))  # intrinsics held: no ray columns
 
 @dataclass
@@ -119,7 +119,7 @@ class LineSystem:
         """
         K = self.curve.n_coefficients
         n_cal = st.n_cal
-        if (self.compiled and jacobians and self.images.n_images <= min(_FUSED_IMAGES, self.chunk_images)
+        if (self.compiled and jacobians and self.images.n_images <= min(_FRAME_IMAGES, self.chunk_images)
                 and 0 not in self._noise and 0 in self._s_cache):
             return self._evaluate_frames(st, flange)
         out = LineNormal(0.0)
