@@ -152,9 +152,10 @@ def test_frame_normal_kernel_equals_numpy(seed, robust, theta, n_img, monkeypatc
     _close(again.H_cal, ref2.H_cal)
 
 
-def test_fold_kernels_equal_numpy_end_to_end():
-    """Frames folded live from the board solution (the first starts the curve, the others continue it):
-    the compiled fold and the numpy references give the same normal equations."""
+@pytest.mark.parametrize("intrinsics_sigma", [None, {"f": 5.0, "c": 5.0, "dist": 0.01}])
+def test_fold_kernels_equal_numpy_end_to_end(intrinsics_sigma):
+    """Frames folded live from the board solution (the first starts the curve, the others continue it), with
+    the intrinsics held or refined: the compiled fold and the numpy references give the same normal equations."""
     import json
 
     from eyesync.service.estimator import Estimator
@@ -162,7 +163,8 @@ def test_fold_kernels_equal_numpy_end_to_end():
     from eyesync.service.messages import parse
     from eyesync.simdata.line import LineScenario, simulate_line
 
-    log = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
+    log = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8,
+                                     intrinsics_sigma=intrinsics_sigma)).messages
     lines = [i for i, (t, _, _) in enumerate(log) if t == "camera/line"]
     est = Estimator()
     for topic, _, payload in log[:lines[0]]:
@@ -174,6 +176,7 @@ def test_fold_kernels_equal_numpy_end_to_end():
     joints = (est.joints.stamps, est.joints.positions)
     dets = [parse(t, json.dumps(p).encode()) for t, _, p in log[lines[0]:lines[40] + 1] if t == "camera/line"]
     anchor = est.last_line_anchor
+    assert (anchor.state.theta is not None) == (intrinsics_sigma is not None)
     lives = []
     for compiled in (True, False):
         system = dataclasses.replace(anchor.system, compiled=compiled)
