@@ -113,17 +113,20 @@ def _watched(anchor, frames, joints):
     ``ServiceConfig.diverge_sigma``), the frames so far folded again at the live estimate."""
     live, folded = IncrementalLine(anchor), []
     for f in frames:
-        live, done = refold_at(live.anchor, [f], joints, live)
+        try:
+            live, done = refold_at(live.anchor, [f], joints, live)
+        except EyesyncError:  # the service counts it (last_error) and goes on without the frame
+            continue
         folded += done
         if not live.frames:
             continue
         live.estimate({})
         if live.relinearization_due(ServiceConfig.diverge_sigma):
-            again = live.relinearized()
-            for g in frames:
-                if g[0] in folded:
-                    again, _ = refold_at(again.anchor, [g], joints, again)
-            live = again
+            # folded again REFOLD_CHUNK at a time, as the service takes a pass (and a batch answer)
+            try:
+                live, _ = refold_at(live.anchor, [g for g in frames if g[0] in folded], joints, live.relinearized())
+            except EyesyncError:  # a pass that cannot fold its frames is not taken here
+                pass
     return live, folded
 
 
