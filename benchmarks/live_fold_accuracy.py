@@ -17,8 +17,9 @@ answer comes depends on the machine). Here the two tiers are replayed without ti
 ``--variant`` runs the same fold with a change, to find what the error comes from: ``refold`` folds the
 frames together, ``REFOLD_CHUNK`` a fold (the batch child's refold of the frames that came during its
 solve, and the service's when it is behind); ``second_pass`` folds the same frames again at the live estimate (``IncrementalLine.relinearized``);
-``watched`` does so as the service with ``relinearize_live`` does: when the estimate has moved past
-``diverge_sigma`` from its anchor.
+``watched`` does so as the service with ``relinearize_live`` (the default) does: whenever
+``IncrementalLine.relinearization_due`` (past ``diverge_sigma`` from its linearization point, in its own
+sigmas), refolding ``REFOLD_CHUNK`` frames at a time. The default run (``plain`` and ``watched``) takes ~40 s.
 
     python benchmarks/live_fold_accuracy.py                       # cuts every 10 frames, N = 5 20 50 100
     python benchmarks/live_fold_accuracy.py --cuts 100 150 --frames 20
