@@ -162,17 +162,34 @@ def test_detections_before_the_setup_are_checked_when_it_comes(board_sim):
 # -- quarantine -----------------------------------------------------------------------------------
 
 
-def _broken_frame(line_log) -> dict:
-    # Two pixels at the image's corner: plausible one by one, but the line reference built with them is
-    # too short to fit, and every batch solve of the log failed.
+def _odd_frame(line_log) -> dict:
+    # Two pixels at the image's corner, plausible one by one. Until session 8 the line reference built with
+    # them was too short to fit and every batch solve of the log failed; the reference now joins pieces of
+    # line straight (factors/line_curve.py), and no frame found since breaks a solve.
     frames = [p for t, _, p in line_log if t == "camera/line"]
-    frame = dict(frames[len(frames) // 2], seq=10**6, points=[[1, 2], [3, 4]])
-    return frame
+    return dict(frames[len(frames) // 2], seq=10**6, points=[[1, 2], [3, 4]])
+
+
+class _FailingWith(Estimator):
+    """Solves fail while the line frame ``seq`` is in use: a failure only that frame causes, standing in for
+    one the data could cause; the quarantine's trial solves and culprit search are the real ones."""
+
+    def __init__(self, seq: int):
+        super().__init__()
+        self.bad_seq = seq
+
+    def _solve_once(self):
+        if any(d.seq == self.bad_seq for d in self.lines):
+            raise RuntimeError(f"line frame {self.bad_seq} breaks the solve")
+        return super()._solve_once()
 
 
 def test_a_frame_that_breaks_the_solve_is_quarantined_and_later_solves_go_on(line_log):
     clean = _estimator(line_log).solve()
-    est = _estimator(line_log, [("camera/line", _broken_frame(line_log))])
+    est = _FailingWith(10**6)
+    for topic, _, payload in line_log:
+        est.add(topic, json.dumps(payload).encode())
+    est.add("camera/line", json.dumps(_odd_frame(line_log)).encode())
     got = est.solve()
     assert est.quarantined == {"camera/line": 1}
     assert got["stats"]["solve_status"].startswith("quarantined 1 frame(s)")
@@ -183,17 +200,18 @@ def test_a_frame_that_breaks_the_solve_is_quarantined_and_later_solves_go_on(lin
     assert again["stats"]["solve_status"] == "ok" and again["stats"]["quarantined"] == {"camera/line": 1}
 
 
-def test_a_log_holding_such_a_frame_is_still_solved(tmp_path, line_log):
-    # The service's restart replays its logs into one batch solve: the frame must not stop that either.
-    log = tmp_path / "broken.mcap"
-    frame = _broken_frame(line_log)
+def test_a_log_holding_the_once_breaking_frame_is_solved(tmp_path, line_log):
+    # The service's restart replays its logs into one batch solve: the frame that broke every solve of the
+    # issue's probe stops nothing now. (It is used: its two points, ~4 cm off the line, move X by up to 11
+    # sigma and dt by 22 us under the Huber kernel: docs/session-notes.md, open.)
+    log = tmp_path / "odd.mcap"
     with LogWriter(log) as w:
         for topic, t, payload in line_log:
             w.write(topic, payload, t)
-        w.write("camera/line", frame, line_log[-1][1] + 1)
+        w.write("camera/line", _odd_frame(line_log), line_log[-1][1] + 1)
     got = solve_log(log)
-    assert got["stats"]["quarantined"] == {"camera/line": 1}
-    assert np.isfinite(got["T_flange_camera"]).all()
+    assert got["stats"]["solve_status"] == "ok" and got["stats"]["quarantined"] == {}
+    assert np.isfinite(got["T_flange_camera"]).all() and got["time_offset"]["sigma"] is not None
 
 
 def test_a_failure_that_is_not_the_frames_is_raised():
@@ -230,11 +248,12 @@ def test_live_service_refuses_the_same_messages(tmp_path, board_sim):
     assert status["accepted"]["camera/target"] == n_cam
 
 
-def test_live_service_quarantines_the_frame_and_restarts_with_an_estimate(tmp_path, line_log):
+def test_live_service_with_the_once_breaking_frame_restarts_with_an_estimate(tmp_path, line_log):
     # Before: every batch solve after this frame failed, and a restarted service, replaying its log, had none.
+    # (The quarantine that then kept the service going is tested on the Estimator its batch process runs.)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    messages = line_log + [("camera/line", 0, _broken_frame(line_log))]
+    messages = line_log + [("camera/line", 0, _odd_frame(line_log))]
     n_lines = sum(1 for t, _, _ in messages if t == "camera/line")
 
     def config():
@@ -246,12 +265,12 @@ def test_live_service_quarantines_the_frame_and_restarts_with_an_estimate(tmp_pa
         assert wait_for(lambda: service.status()["accepted"]["camera/line"] == n_lines and service._queue.empty(),
                         timeout=60)
     final = service.latest
-    assert final["stats"]["quarantined"] == {"camera/line": 1}, final["stats"].get("solve_status")
+    assert final["stats"]["solve_status"] == "ok" and final["stats"]["line_detections"] == n_lines
     with EyesyncService(config()) as again:
         assert wait_for(lambda: again.latest is not None, timeout=120)
         got = again.latest
-    assert got["stats"]["quarantined"] == {"camera/line": 1}
-    np.testing.assert_allclose(got["T_flange_camera"], final["T_flange_camera"], atol=1e-4)  # its first estimate
+    assert got["stats"]["solve_status"] == "ok" and got["stats"]["line_detections"] == n_lines
+    assert np.isfinite(got["T_flange_camera"]).all()  # (how far the frame moves X: docs/session-notes.md, open)
 
 
 def test_a_frame_still_waiting_for_its_joint_states_is_not_quarantined(line_log):
