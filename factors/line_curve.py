@@ -221,7 +221,36 @@ def _filled_gaps(chain: np.ndarray, cell: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int = 1,
+STRAY_POINTS = 100  # a piece of the cloud with fewer points than this and under 1 % of them is a stray
+STRAY_FRACTION = 0.01
+
+
+def _without_strays(centers: np.ndarray, counts: np.ndarray, link: float) -> np.ndarray:
+    """The cells (C, 2) m less the pieces of the cloud too small to be line seen: groups of cells within
+    ``link`` m of each other holding fewer than ``STRAY_POINTS`` points and under ``STRAY_FRACTION`` of them
+    (``counts`` per cell). Two pixels at the image's corner, ~4 cm off the line, had become a detour of the
+    reference (0.61 -> 1.17 m) and moved X 11 sigma. The largest piece is always kept."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(centers) < 2:
+        return centers
+    pairs = cKDTree(centers).query_pairs(r=link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(centers),) * 2)
+    n, label = connected_components(graph, directed=False)
+    if n == 1:
+        return centers
+    size = np.bincount(label, weights=counts, minlength=n)
+    keep = (size >= STRAY_POINTS) | (size >= STRAY_FRACTION * counts.sum())
+    keep[np.argmax(size)] = True
+    return centers[keep[label]]
+
+
+REFERENCE_CELL_M = 0.015  # the grid the line's cloud is averaged on to chain it (``order_points_along_curve``)
+
+
+def order_points_along_curve(p2: np.ndarray, cell: float = REFERENCE_CELL_M, min_count: int = 1,
                              smoothing: float = 1e-3, knot_m: float = 0.1) -> np.ndarray:
     """A polyline (K, 2) through a cloud of points on one open, smooth curve.
 
@@ -240,7 +269,7 @@ def order_points_along_curve(p2: np.ndarray, cell: float = 0.015, min_count: int
     centers = np.zeros((counts.size, 2))
     np.add.at(centers, inv, p2)
     centers /= counts[:, None]
-    centers = centers[counts >= min_count]
+    centers = _without_strays(centers[counts >= min_count], counts[counts >= min_count], 2 * cell)
     mean = centers.mean(axis=0)
     axis = np.linalg.svd(centers - mean, full_matrices=False)[2][0]
     start = int(np.argmin((centers - mean) @ axis))

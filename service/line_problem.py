@@ -19,7 +19,8 @@ from eyesync.factors.camera import undistort, undistort_jacobian
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import dh_arrays, exposure_flange_poses
 from eyesync.factors.kinematics import Robot
-from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve, image_outliers, order_points_along_curve
+from eyesync.factors.line_curve import (REFERENCE_CELL_M, PlaneFrame, ReferenceCurve, image_outliers,
+                                        order_points_along_curve)
 from eyesync.factors.line_factor import LineImages, reconstruct
 from eyesync.service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
 from eyesync.service.line_system import LineState, LineSystem
@@ -140,13 +141,15 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     pts = _line_points(dets, spec.robot, params, c, joints, X, dt0, theta, spec.camera.skew, plane,
                        max(config.outlier_px, 8 * spec.pixel_sigma))
     p2 = plane.to_2d(pts.p)
-    curve = ReferenceCurve.from_polyline(extended_past_points(order_points_along_curve(p2), p2,
-                                                              config.knot_spacing / 4), config.knot_spacing)
+    # The cloud passes the chain's end cells by about a cell (their averages lie inside it): reach 5 cells.
+    curve = ReferenceCurve.from_polyline(extended_past_points(order_points_along_curve(p2), p2, config.knot_spacing / 4,
+                                                              reach=5 * REFERENCE_CELL_M), config.knot_spacing)
     images = LineImages(pts.rays, pts.image, pts.stamps, _pixels_per_metre(theta, plane, curve, pts),
                         pts.cc @ plane.normal - plane.offset,
                         *(_ray_jacobian(theta, spec.camera.skew, pts.rays) if refine_intrinsics else (None, None)))
     system = LineSystem(images=images, joints=joints, robot=spec.robot, params=params, plane=plane, curve=curve,
-                        pixel_sigma=spec.pixel_sigma, joint_sigma=spec.joint_sigma, robust=robust, robust_k=robust_k)
+                        pixel_sigma=spec.pixel_sigma, joint_sigma=spec.joint_sigma, robust=robust, robust_k=robust_k,
+                        gross_px=GROSS_GATE * max(config.outlier_px, 8 * spec.pixel_sigma))
 
     K = curve.n_coefficients
     priors = gtsam.NonlinearFactorGraph()
@@ -168,9 +171,14 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
                                 minlength=len(dets)).astype(int), float(stamps_j[-1] - W))
 
 
-def extended_past_points(xy: np.ndarray, p2: np.ndarray, margin: float) -> np.ndarray:
+GROSS_GATE = 3.0  # x the gross-outlier distance (LineConfig.outlier_px or 8 sigma): the second stage's gate
+
+
+def extended_past_points(xy: np.ndarray, p2: np.ndarray, margin: float, reach: float | None = None) -> np.ndarray:
     """The polyline ``xy`` (K, 2) continued straight along its end tangents to ``margin`` m past the
-    farthest of the points ``p2`` (N, 2) beyond each end.
+    farthest of the points ``p2`` (N, 2) beyond each end; with ``reach`` (m), of those within ``reach`` of
+    that end only: on a curved line a point far from the end can lie far along its tangent (a stray
+    frame's two points mid-cloud had made a 0.61-m reference 1.17 m long).
 
     The polyline through the points' cell averages can end inside the cloud, and points past a reference's
     end have their foot clamped there: they were measured against the end tangent continued straight, the
@@ -188,7 +196,8 @@ def extended_past_points(xy: np.ndarray, p2: np.ndarray, margin: float) -> np.nd
         if norm < 1e-9:
             continue
         t /= norm
-        overhang = max(float(np.max((p2 - xy[end]) @ t)), 0.0) + margin
+        near = p2 if reach is None else p2[np.linalg.norm(p2 - xy[end], axis=1) <= reach]
+        overhang = max(float(np.max((near - xy[end]) @ t, initial=0.0)), 0.0) + margin
         steps = np.linspace(0.0, overhang, max(2, int(np.ceil(overhang / 2e-3)) + 1))[1:]
         ext = xy[end] + steps[:, None] * t
         out = [ext[::-1]] + out if end == 0 else out + [ext]

@@ -89,6 +89,10 @@ class LineSystem:
     # Hold the robust weights with the noise model (set per solve): reweighting at every evaluation
     # makes the cost jump by ~1e-5 of itself, which LM cannot tell from a real increase.
     freeze_weights: bool = False
+    # With the weights held (a solve's second stage, from the first stage's solution): a point farther than
+    # this (px) from the curve gets weight 0, not Huber's (which still pulls with k sigma): a stray frame's
+    # two points ~4 cm off the line moved X 11 sigma. None: no gate.
+    gross_px: float | None = None
     compiled: bool = True  # the compiled kernels (factors/kernels/); False: their numpy references
 
     def __post_init__(self):
@@ -107,6 +111,13 @@ class LineSystem:
         for a in range(0, self.images.n_images, self.chunk_images):
             p0, p1 = np.searchsorted(self.images.image, [a, a + self.chunk_images])
             self._s_cache[a] = s[p0:p1]
+
+    @property
+    def gated_points(self) -> int:
+        """Points the gross gate holds at weight 0 (``gross_px``), over the chunks evaluated since the refresh."""
+        if not (self.freeze_weights and self.gross_px is not None):
+            return 0
+        return int(sum(np.count_nonzero(n[3] == 0.0) for n in self._noise.values()))
 
     def refresh_noise(self) -> None:
         """Recompute the joint-noise covariances at the next evaluation's state."""
@@ -137,7 +148,10 @@ class LineSystem:
                                 compiled=self.compiled)
             self._s_cache[a] = ev.s
             if a not in self._noise:
-                self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, ev.robust_w)
+                w = ev.robust_w
+                if self.freeze_weights and self.gross_px is not None:
+                    w = np.where(np.abs(ev.e) > self.gross_px, 0.0, w)
+                self._noise[a] = (ev.de_pose, ev.J_q, ev.w2, w)
             if self.freeze_weights:
                 ev.robust_w = self._noise[a][3]
             self._accumulate(imgs, ev, self._noise[a][:3], out, jacobians, K)

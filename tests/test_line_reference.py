@@ -66,3 +66,20 @@ def test_a_line_seen_in_two_pieces_far_apart_is_joined_straight():
     # offsets absorb that)
     near = np.min(np.linalg.norm(p[::50, None, :] - poly[None, :, :], axis=2), axis=1)
     assert near.max() < 4e-3, near.max()
+
+
+def test_a_stray_frames_points_off_the_line_are_left_out_of_the_reference():
+    """A dense arc of line points and two points 4 cm off it (a stray frame): the chain is the arc's alone,
+    and the reference is not continued towards points far from its ends along its end tangents."""
+    rng = np.random.default_rng(3)
+    a = np.linspace(0.0, 4.0, 6000)
+    arc = np.column_stack([0.3 * np.cos(a), 0.3 * np.sin(a)]) + rng.normal(0, 5e-4, (len(a), 2))
+    stray = np.array([[0.26, 0.04], [0.2605, 0.0402]])  # 4 cm inside the arc near its start
+    length = lambda xy: float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))  # noqa: E731
+    clean = order_points_along_curve(arc)
+    with_stray = order_points_along_curve(np.vstack([arc, stray]))
+    assert abs(length(with_stray) - length(clean)) < 1e-3, (length(with_stray), length(clean))
+    # 229 degrees of arc: along the tangent at its end, its start lies 0.23 m past that end.
+    end_tangent_far = extended_past_points(clean, np.vstack([arc, stray]), 0.005)
+    near_only = extended_past_points(clean, np.vstack([arc, stray]), 0.005, reach=0.075)
+    assert length(near_only) < length(clean) + 0.16 and length(end_tangent_far) > length(clean) + 0.2

@@ -202,8 +202,9 @@ def test_a_frame_that_breaks_the_solve_is_quarantined_and_later_solves_go_on(lin
 
 def test_a_log_holding_the_once_breaking_frame_is_solved(tmp_path, line_log):
     # The service's restart replays its logs into one batch solve: the frame that broke every solve of the
-    # issue's probe stops nothing now. (It is used: its two points, ~4 cm off the line, move X by up to 11
-    # sigma and dt by 22 us under the Huber kernel: docs/session-notes.md, open.)
+    # issue's probe stops nothing now, and moves nothing: its two points, ~4 cm off the line, are a stray
+    # piece of the cloud (not in the reference) and gross outliers (weight 0). With the reference joined
+    # straight and neither of those, X moved 11 sigma and dt 22 us.
     log = tmp_path / "odd.mcap"
     with LogWriter(log) as w:
         for topic, t, payload in line_log:
@@ -211,7 +212,11 @@ def test_a_log_holding_the_once_breaking_frame_is_solved(tmp_path, line_log):
         w.write("camera/line", _odd_frame(line_log), line_log[-1][1] + 1)
     got = solve_log(log)
     assert got["stats"]["solve_status"] == "ok" and got["stats"]["quarantined"] == {}
-    assert np.isfinite(got["T_flange_camera"]).all() and got["time_offset"]["sigma"] is not None
+    clean = _estimator(line_log).solve()
+    d = np.abs(np.asarray(got["T_flange_camera"])[:3, 3] - np.asarray(clean["T_flange_camera"])[:3, 3])
+    assert np.all(d < 0.5 * np.asarray(clean["hand_eye_sigma"]["trans"])), d
+    for name in ("time_offset", "scale_error", "rotation_error"):
+        assert abs(got[name]["value"] - clean[name]["value"]) < 0.5 * clean[name]["sigma"], name
 
 
 def test_a_failure_that_is_not_the_frames_is_raised():
@@ -270,7 +275,10 @@ def test_live_service_with_the_once_breaking_frame_restarts_with_an_estimate(tmp
         assert wait_for(lambda: again.latest is not None, timeout=120)
         got = again.latest
     assert got["stats"]["solve_status"] == "ok" and got["stats"]["line_detections"] == n_lines
-    assert np.isfinite(got["T_flange_camera"]).all()  # (how far the frame moves X: docs/session-notes.md, open)
+    # Its first estimate (a batch solve of the replayed log) against the last one published before the stop.
+    sigma = np.asarray(got["hand_eye_sigma"]["trans"])
+    d_t = np.abs(np.asarray(got["T_flange_camera"])[:3, 3] - np.asarray(final["T_flange_camera"])[:3, 3])
+    assert np.all(d_t < 3 * sigma), (d_t, sigma)
 
 
 def test_a_frame_still_waiting_for_its_joint_states_is_not_quarantined(line_log):
