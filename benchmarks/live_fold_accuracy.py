@@ -50,7 +50,7 @@ from soak import sigma_distances  # noqa: E402
 from eyesync.factors.errors import EyesyncError  # noqa: E402
 from eyesync.service.estimator import Estimator  # noqa: E402
 from eyesync.service.frame_ledger import used_by_batch  # noqa: E402
-from eyesync.service.incremental import JOINTS_AFTER, IncrementalLine, joint_step, refold_at  # noqa: E402
+from eyesync.service.incremental import IncrementalLine, joint_step, joints_after, refold_at  # noqa: E402
 from eyesync.service.log import read_log  # noqa: E402
 from eyesync.service.messages import parse  # noqa: E402
 from eyesync.service.server import ServiceConfig  # noqa: E402
@@ -144,7 +144,7 @@ def one_cut(messages, line_index: list[int], joint_stamps: np.ndarray, cut: int,
         last = messages[line_index[cut + N - 1]]
         dt = anchor.state.dt if anchor is not None else 0.0
         step = joint_step(joint_stamps[:, 1])
-        m = ready_index(messages, joint_stamps, parse(*last).stamp + dt + JOINTS_AFTER * step)
+        m = ready_index(messages, joint_stamps, parse(*last).stamp + dt + joints_after(step) * step)
         same_est, same, lines = batch(messages[:m])
         row = {"cut": cut, "N": N, "messages": [n, m]}
         if same is None or anchor is None or anchor_est is None:

@@ -75,18 +75,43 @@ def interpolate_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray)
     return q, qdot, idx, w
 
 
-def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half_window: int = 5,
+FIT_HALF_SPAN_S = 0.02  # s of joint samples each side of an exposure that the local fit spans
+MIN_HALF_WINDOW = 5
+
+
+def half_window_for_step(step: float) -> int:
+    """Samples each side of an exposure for ``smooth_joints`` at a sampling ``step`` (s): ~``FIT_HALF_SPAN_S``,
+    at least ``MIN_HALF_WINDOW``. Five samples were 20 ms at 250 Hz but 5 ms at 1 kHz, where dt came out
+    ~3.5 of its sigmas off (1-minute simdata logs, seeds 15-17: +32, -25, +28 us at 7-9 us; with 20 samples
+    -0.5, -6.1, -6.2 at 5-6 us)."""
+    return max(MIN_HALF_WINDOW, int(round(FIT_HALF_SPAN_S / step))) if step > 0.0 else MIN_HALF_WINDOW
+
+
+def fit_half_window(stamps: np.ndarray) -> int:
+    """``half_window_for_step`` of the median step of (at most 64 steps in the middle of) ``stamps``."""
+    K = len(stamps)
+    if K < 3:
+        return MIN_HALF_WINDOW
+    m = min(K - 1, 64)
+    a = (K - 1 - m) // 2
+    return half_window_for_step(float(np.median(np.diff(stamps[a:a + m + 1]))))
+
+
+def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half_window: int | None = None,
                   degree: int = 3, *, compiled: bool = True):
     """Joint angles and rates at times ``t`` from a local polynomial least-squares fit.
 
     The samples ``k - half_window + 1 .. k + half_window`` around each ``t`` (shifted inside the
     stream at its ends) are fitted by a polynomial of ``degree`` in ``tau = stamp - t``; its value
-    and slope at ``tau = 0`` are the angles and rates. Same shapes and returns as
-    ``interpolate_joints`` (``idx`` and ``w`` then have ``2 half_window`` columns). ``compiled``: the
-    fit as one kernel (``factors.kernels.exposure``); ``False``: the numpy reference below.
+    and slope at ``tau = 0`` are the angles and rates. ``half_window`` None: ``fit_half_window(stamps)``
+    (+-20 ms of samples). Same shapes and returns as ``interpolate_joints`` (``idx`` and ``w`` then have
+    ``2 half_window`` columns). ``compiled``: the fit as one kernel (``factors.kernels.exposure``);
+    ``False``: the numpy reference below.
     """
     t = np.atleast_1d(np.asarray(t, dtype=float))
     K = len(stamps)
+    if half_window is None:
+        half_window = fit_half_window(stamps)
     n = 2 * half_window
     if K < n:
         return interpolate_joints(stamps, positions, t)

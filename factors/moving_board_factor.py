@@ -16,7 +16,7 @@ import numpy as np
 
 from eyesync.factors.board_factor import board_residual
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.exposure import dh_arrays, exposure_flange_poses
+from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.line_factor import _se3_inverse, adjoint
 
@@ -30,9 +30,10 @@ def moving_board_residual(uv, p_target, joints, *, stamp: float, robot: Robot, p
     ``compiled``: the corners by ``factors.kernels.board`` (one call instead of ~70 numpy calls per
     linearization); ``False``: ``board_residual``, the reference.
     """
-    if compiled and isinstance(robot, Robot) and len(joints[0]) >= 2 * _HALF_WINDOW:
+    half_window = fit_half_window(joints[0])
+    if compiled and isinstance(robot, Robot) and len(joints[0]) >= 2 * half_window:
         return _moving_board_compiled(uv, p_target, joints, stamp + dt, robot, params, X, T_base_target, c, theta,
-                                      skew, pixel_sigma, robust, robust_k, jacobians)
+                                      skew, pixel_sigma, robust, robust_k, jacobians, half_window)
     T, V, J_c, J_q, w2 = exposure_flange_poses(robot, joints[0], joints[1], np.array([stamp + dt]), params, c,
                                                compiled=compiled)
     if compiled:
@@ -51,11 +52,12 @@ def moving_board_residual(uv, p_target, joints, *, stamp: float, robot: Robot, p
     return e, H
 
 
-_HALF_WINDOW, _DEGREE = 5, 3  # smooth_joints' defaults, as exposure_flange_poses fits them
+_DEGREE = 3  # smooth_joints' default, as exposure_flange_poses fits them (the window: fit_half_window)
 
 
 def _moving_board_compiled(uv, p_target, joints, t: float, robot: Robot, params, X: gtsam.Pose3,
-                           T_base_target: gtsam.Pose3, c, theta, skew, pixel_sigma, robust, robust_k, jacobians):
+                           T_base_target: gtsam.Pose3, c, theta, skew, pixel_sigma, robust, robust_k, jacobians,
+                           half_window: int):
     """A DH robot's ``moving_board_residual`` as one kernel call (``factors.kernels.board.moving_board``)."""
     from eyesync.factors.kernels import board as kernel  # numba loads at the first linearization
     from eyesync.factors.kernels.line import ROBUST_CODES
@@ -68,7 +70,7 @@ def _moving_board_compiled(uv, p_target, joints, t: float, robot: Robot, params,
         delta[list(params)] = c
         dh = dh + delta.reshape(-1, 4)
     ok, e, H_X, H_bt, H_dt, H_c, H_th, H_q, w2 = kernel.moving_board(
-        joints[0], joints[1], float(t), _HALF_WINDOW, _DEGREE, dh, robot.modified, T_last, joint_cols,
+        joints[0], joints[1], float(t), int(half_window), _DEGREE, dh, robot.modified, T_last, joint_cols,
         np.asarray(params, dtype=np.int64), X.matrix(), T_base_target.matrix(), p_target, uv,
         np.ascontiguousarray(theta, dtype=float), float(skew), float(pixel_sigma), ROBUST_CODES[robust],
         float(robust_k), bool(jacobians))

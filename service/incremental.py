@@ -38,6 +38,7 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.errors import EyesyncError
+from eyesync.factors.exposure import half_window_for_step
 from eyesync.factors.gaussian import (GaussianPrior, NotPositiveDefinite, covariance, information_from_covariance,
                                       scaled_cholesky, solve)
 from eyesync.factors.line_curve import ReferenceCurve
@@ -65,8 +66,12 @@ _MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then
 # Frames folded into an anchor without line data (``LineAnchor.from_board``): linearized at dt = dz = da = 0,
 # good for the second or so until the first batch solve with lines; if that does not come, frames wait.
 _MAX_FRAMES_BEFORE_LINE_SOLVE = 250
-# Joint samples the exposure fit needs after ``stamp + dt`` (factors.exposure.smooth_joints: +-5), plus one.
-JOINTS_AFTER = 6
+def joints_after(step: float) -> int:
+    """Joint samples the exposure fit needs after ``stamp + dt`` at a sampling ``step`` (s), plus one
+    (``factors.exposure.smooth_joints``: +-20 ms of samples, at least 5)."""
+    return half_window_for_step(step) + 1
+
+
 REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (16 take ~5 ms)
 
 
@@ -469,16 +474,17 @@ def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
 
     ``frames``: (index in the service's stream, detection) of the frames the anchor's batch solve did not
     use (and ``live``, if given, has not folded yet); those whose joint states have all arrived
-    (``JOINTS_AFTER`` samples past ``stamp + dt``, the service's rule) are folded, ``REFOLD_CHUNK`` at a
+    (``joints_after`` samples past ``stamp + dt``, the service's rule) are folded, ``REFOLD_CHUNK`` at a
     time as the service would, the oldest first, until ``time.perf_counter()`` passes ``deadline``.
     Returns the updater and the indices folded now (the service folds the others: those whose joint
     states had not come, and those past the deadline).
     """
     live = IncrementalLine(anchor) if live is None else live
     stamps = joints[0]
-    if len(stamps) < 2 * JOINTS_AFTER or not frames:
+    step = joint_step(stamps)
+    if len(stamps) < 2 * joints_after(step) or not frames:
         return live, []
-    lag = anchor.state.dt + JOINTS_AFTER * joint_step(stamps)
+    lag = anchor.state.dt + joints_after(step) * step
     ready = sorted((f for f in frames if f[1].stamp + lag <= stamps[-1]), key=lambda f: f[0])
     done = 0
     while done < len(ready) and time.perf_counter() < deadline:

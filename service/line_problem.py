@@ -17,7 +17,7 @@ import numpy as np
 
 from eyesync.factors.camera import undistort, undistort_jacobian
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.exposure import dh_arrays, exposure_flange_poses
+from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.line_curve import (REFERENCE_CELL_M, PlaneFrame, ReferenceCurve, image_outliers,
                                         order_points_along_curve)
@@ -279,18 +279,20 @@ def line_points_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray,
     With ``system.compiled`` and a DH robot, one kernel (``factors.kernels.fold.frame_points``) does it all;
     else (and as the kernel's reference) ``_line_points``.
     """
-    if system.compiled and isinstance(system.robot, Robot) and len(system.joints[0]) >= 2 * _HALF_WINDOW:
+    half_window = fit_half_window(system.joints[0])
+    if system.compiled and isinstance(system.robot, Robot) and len(system.joints[0]) >= 2 * half_window:
         return _line_points_compiled(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew,
-                                     system.plane, outlier_px)
+                                     system.plane, outlier_px, half_window)
     return _line_points(dets, system.robot, system.params, c, system.joints, X, dt, theta, skew, system.plane,
                         outlier_px)
 
 
-_HALF_WINDOW, _DEGREE = 5, 3  # factors.exposure.smooth_joints' defaults, which exposure_flange_poses uses
+_DEGREE = 3  # factors.exposure.smooth_joints' default, which exposure_flange_poses uses
 
 
 def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, joints, X: np.ndarray, dt: float,
-                          theta: np.ndarray, skew: float, plane: PlaneFrame, outlier_px: float) -> LinePoints:
+                          theta: np.ndarray, skew: float, plane: PlaneFrame, outlier_px: float,
+                          half_window: int) -> LinePoints:
     """``_line_points`` of a DH robot's frames as four kernel calls: the outliers, the exposure fit, FK with
     its Jacobian, and ``factors.kernels.fold.frame_points`` (the numpy around them was ~0.2 ms a frame)."""
     from eyesync.factors.kernels import I8, exposure, fold as kernel, outliers, writable
@@ -307,11 +309,11 @@ def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, jo
     bad = outliers.image_outliers(pix[:, 0].copy(), pix[:, 1].copy(), starts, counts, float(outlier_px), 3, 6, 2.0)
     # The exposure fit's windows (factors.exposure.smooth_joints) and the flange poses there
     js, jq = writable(joints[0]), writable(joints[1])
-    t, n = stamps + dt, 2 * _HALF_WINDOW
-    inside, first = kernel.exposure_windows(js, t, _HALF_WINDOW, n)
+    t, n = stamps + dt, 2 * half_window
+    inside, first = kernel.exposure_windows(js, t, half_window, n)
     if not inside:
         raise EyesyncError("an exposure time lies outside the joint states received")
-    q, qdot, _, w = exposure.smooth_fit(js, jq, t, first, n, _DEGREE, _HALF_WINDOW)
+    q, qdot, _, w = exposure.smooth_fit(js, jq, t, first, n, _DEGREE, half_window)
     dh, T_last, joint_cols = dh_arrays(robot)
     if c is not None and len(params):  # the corrections, as exposure_flange_poses adds them
         delta = np.zeros(robot.n_params)

@@ -45,7 +45,7 @@ from eyesync.service.estimator import EstimatorConfig
 from eyesync.service.foxglove import EstimateLogger
 from eyesync.service.frame_ledger import BatchRef, FrameLedger
 from eyesync.service.identity import ALIVE, SecondServiceWatch, ServiceIdentity, refuse_second, setup_sha256
-from eyesync.service.incremental import JOINTS_AFTER, REFOLD_CHUNK, IncrementalLine, joint_step
+from eyesync.service.incremental import REFOLD_CHUNK, IncrementalLine, joint_step, joints_after
 from eyesync.service.joint_buffer import JointWindow, SeqWindow
 from eyesync.service.log import LogError, read_log
 from eyesync.service.log_process import SET_ASIDE_SUFFIX, LogProcess, log_files
@@ -727,7 +727,7 @@ class EyesyncService:
         if n > 10 and abs(n - self._joint_step[0]) >= 100:  # the sampling step, again every 100 states
             last = self._joints.last_stamp
             self._joint_step = (n, joint_step(self._joints.around(last, last, margin=10)[0]))
-        return dt + JOINTS_AFTER * self._joint_step[1]
+        return dt + joints_after(self._joint_step[1]) * self._joint_step[1]
 
     def _ready_at(self) -> float:
         """The joint stamp at which the oldest waiting line frame can be folded (inf: none waits)."""
@@ -738,7 +738,8 @@ class EyesyncService:
         live = self._live if live is None else live
         a = live.anchor
         t = np.array([f.stamp for f in frames]) + a.state.dt
-        joints = self._joints.around(float(t.min()), float(t.max()), margin=12)
+        margin = joints_after(self._joint_step[1]) + 6  # the exposure fit's samples either side, and some
+        joints = self._joints.around(float(t.min()), float(t.max()), margin=margin)
         if len(joints[0]) < 12 or joints[0][0] > t.min() or joints[0][-1] < t.max():
             raise EyesyncError("joint states around a line frame fell out of the window")
         return live.fold([f.det for f in frames], joints)

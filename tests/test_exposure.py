@@ -71,3 +71,24 @@ def test_smoothing_fit_accurate_and_phase_independent_noise():
     w2_cubic = (interpolate_joints(stamps, _trajectory(stamps), phases)[3] ** 2).sum(axis=1)
     assert np.ptp(w2_smooth) / w2_smooth.mean() < 0.15
     assert np.ptp(w2_cubic) / w2_cubic.mean() > 0.3
+
+
+def test_the_exposure_fit_spans_the_same_time_at_any_joint_rate():
+    """+-20 ms of samples (at least 5): at 1 kHz five samples were 5 ms, and dt came out ~3.5 of its sigmas
+    off on 1-minute logs (docs/benchmarks.md, "dt at 1 kHz")."""
+    from eyesync.factors.exposure import fit_half_window, smooth_joints
+
+    rng = np.random.default_rng(0)
+    for rate, half in ((125.0, 5), (250.0, 5), (500.0, 10), (1000.0, 20), (2000.0, 40)):
+        stamps = np.arange(0.0, 1.0, 1.0 / rate)
+        assert fit_half_window(stamps) == half, rate
+        q = np.column_stack([np.sin(stamps + j) for j in range(6)]) + rng.normal(0, 2e-5, (len(stamps), 6))
+        _, qdot, idx, _ = smooth_joints(stamps, q, np.array([0.5003]))
+        span = stamps[idx[0, -1]] - stamps[idx[0, 0]]
+        assert idx.shape[1] == 2 * half and (rate < 250.0 or abs(span - 0.04) <= 1.0 / rate), (rate, span)
+        # The fitted rate's noise is set by the span: ~1e-3 rad/s at every rate (five samples at 1 kHz: ~1e-2).
+        assert np.all(np.abs(qdot[0] - np.cos(0.5003 + np.arange(6))) < 5e-3), (rate, qdot)
+    _, short, _, _ = smooth_joints(stamps[:2000], q[:2000], np.array([0.5003]), half_window=5)  # 2 kHz, 5 samples
+    assert np.max(np.abs(short[0] - np.cos(0.5003 + np.arange(6)))) > 5e-3
+    gappy = np.concatenate([np.arange(0.0, 0.5, 1e-3), np.arange(90.0, 90.5, 1e-3)])  # a 90-s gap: the median step
+    assert fit_half_window(gappy) == 20

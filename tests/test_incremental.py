@@ -213,13 +213,13 @@ def test_folding_more_frames_than_one_chunk_at_once(three_quarters):
 
 def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(three_quarters):
     """What the solver process hands back with an answer: the frames after its snapshot, folded at it."""
-    from eyesync.service.incremental import JOINTS_AFTER, REFOLD_CHUNK, refold_at
+    from eyesync.service.incremental import REFOLD_CHUNK, joint_step, joints_after, refold_at
 
     anchor, dets = three_quarters.anchor, three_quarters.dets
     frames = list(enumerate(dets, start=three_quarters.cut))
     # The joint states stop a little after the 20th frame: the frames past it must wait.
     stamps, positions = three_quarters.joints
-    n = int(np.searchsorted(stamps, dets[20].stamp + anchor.state.dt)) + JOINTS_AFTER + 1
+    n = int(np.searchsorted(stamps, dets[20].stamp + anchor.state.dt)) + joints_after(joint_step(stamps)) + 1
     joints = (stamps[:n], positions[:n])
     live, folded = refold_at(anchor, frames, joints)
     assert 15 <= len(folded) <= 22 and folded == [i for i, _ in frames[:len(folded)]]
@@ -299,7 +299,7 @@ def _live_vs_batch(messages, cut: int, n: int, watched: bool):
     line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
     est, anchor_est, _ = _solved(messages[:line_at[cut]])
     anchor = est.last_line_anchor
-    # Up to the joint state that makes the n-th frame ready (JOINTS_AFTER samples past stamp + dt)
+    # Up to the joint state that makes the n-th frame ready (joints_after samples past stamp + dt)
     ready = parse(*messages[line_at[cut + n - 1]]).stamp + anchor.state.dt + 0.04
     m = next(i for i in range(line_at[cut + n - 1], len(messages))
              if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
