@@ -29,7 +29,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -46,7 +45,7 @@ import orjson  # noqa: E402
 from eyesync.clients.ros2.messages import (JOINT_STATE, JointOrder, JointStateDecoder, joint_state_message,  # noqa: E402
                                    typestore)
 from eyesync.clients.ros2.wire import Attachment, decode_attachment, encode_attachment  # noqa: E402
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import git_describe, run_meta, write_json  # noqa: E402
 
 DEFAULT_JSON = Path("benchmarks/results/cdr_decode.json")
 GOAL_US = 20.0
@@ -184,7 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
                     notes="Jazzy typestore; one process, one thread; no Zenoh")
     out = {"meta": meta, "results": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.json, out)
     print(report(results))
     return out
 

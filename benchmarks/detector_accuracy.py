@@ -25,7 +25,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threads make them slower
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
 # Imported after the path set-up just above (benchmarks/ and the repository root).
-from provenance import git_describe, run_meta
+from provenance import git_describe, run_meta, write_json
 
 from eyesync.clients.sim_cell.detectors import detect_board, detect_line
 from eyesync.clients.sim_cell.scene import CellConfig, SimCell
@@ -141,7 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
                           "one process, on a machine shared with others (about 20 % run to run)")
     out = {"meta": meta, "results": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.json, out)
     print(report(results))
     return out
 

@@ -32,7 +32,7 @@ for p in (REPO, REPO / "benchmarks"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import git_describe, run_meta, write_json  # noqa: E402
 from eyesync.service.batch import estimator_from_log  # noqa: E402
 
 INPUTS = REPO.parent / "shared" / "real" / "inputs"
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"meta": run_meta("ethz_stream.py", argv or [], git_describe(), t_read + t_solve),
               "eyesync": figures, "reference": ref, "comparison": cmp}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.json, result)
 
     mm = lambda v: "(" + ", ".join(f"{x:.1f}" for x in v) + ")"  # noqa: E731
     print(f"{args.log.name}: {s['flange_poses']} flange poses, {s['target_poses']} board poses "

@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
-from provenance import git_describe, run_meta  # noqa: E402
+from provenance import git_describe, run_meta, write_json  # noqa: E402
 from eyesync.factors.kernels import load_cached  # noqa: E402
 from eyesync.service.estimator import Estimator  # noqa: E402
 from eyesync.service.incremental import IncrementalLine  # noqa: E402
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
                     notes="wall clock per frame, one frame per fold, one process; 30-point frames")
     out = {"meta": meta, "results": results}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.json, out)
     print(report(results))
     return out
 

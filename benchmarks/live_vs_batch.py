@@ -41,7 +41,7 @@ if str(REPO / "benchmarks") not in sys.path:
 
 import zenoh  # noqa: E402
 
-from provenance import command_line, git_describe, machine, nproc  # noqa: E402
+from provenance import command_line, git_describe, machine, nproc, write_json  # noqa: E402
 from service_load import free_port  # noqa: E402
 from soak import sigma_distances  # noqa: E402
 from eyesync.factors.errors import EyesyncError  # noqa: E402
@@ -183,7 +183,7 @@ def main(argv=None) -> dict:
                           "over_goal": sum(r["over_goal"] for r in runs),
                           "unstable_anchor": sum(r["unstable"] for r in runs)}}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.json, result)
     print(f"summary: {result['summary']}\nwrote {args.json}")
     return result
 

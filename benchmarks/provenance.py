@@ -10,6 +10,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,13 +49,7 @@ def nproc() -> int:
 def command_line(script: str, argv: list[str]) -> str:
     """``python benchmarks/<script> ARGS`` with paths inside the repository (or the data folder beside it)
     written relative to the repository root, so a committed result names no machine's folders."""
-    def portable(arg: str) -> str:
-        for root, name in ((REPO, ""), (REPO.parent / "shared", "../shared/")):
-            prefix = str(root) + os.sep
-            arg = arg.replace(prefix, name)
-        return arg
-
-    return (f"python benchmarks/{script} " + shlex.join(portable(a) for a in argv)).strip()
+    return (f"python benchmarks/{script} " + shlex.join(portable_text(a) for a in argv)).strip()
 
 
 def run_meta(script: str, argv: list[str], git: str, runtime_s: float, **extra) -> dict:
@@ -66,19 +61,34 @@ def run_meta(script: str, argv: list[str], git: str, runtime_s: float, **extra) 
             "git": git, "runtime_s": runtime_s, **extra}
 
 
+def portable_text(text: str) -> str:
+    """``text`` with this machine's folders replaced: the repository (by nothing), the data folder beside it
+    (``../shared/``) and the temporary folder (``$TMPDIR/``: the runs' work folders), so that a committed
+    result names no machine's paths."""
+    for root, name in ((REPO, ""), (REPO.parent / "shared", "../shared/"), (Path(tempfile.gettempdir()), "$TMPDIR/")):
+        text = text.replace(str(root) + os.sep, name)
+    return text
+
+
+def write_json(path: Path, result: dict, **dumps) -> None:
+    """``result`` as indented JSON at ``path`` (folders made as needed), its paths made portable."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(portable_text(json.dumps(result, indent=1, **dumps)) + "\n")
+
+
 def finish(result: dict, script: str, argv: list[str] | None, t0: float, json_path: Path) -> int:
     """Add the run's ``meta`` (``run_meta``; ``t0``: ``time.perf_counter()`` at its start) to ``result``, write
     it as JSON to ``json_path`` (folders made as needed) and say so; 0, the script's exit status."""
     result["meta"] = run_meta(script, argv if argv is not None else sys.argv[1:], git_describe(),
                               round(time.perf_counter() - t0, 1))
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(result, indent=1) + "\n")
+    write_json(json_path, result)
     print(f"wrote {json_path}")
     return 0
 
 
 def write_results(result: dict, report: str, json_path: Path, markdown_path: Path) -> None:
     """The result as JSON and its report as Markdown (folders made as needed)."""
-    for path, text in ((json_path, json.dumps(result, indent=1)), (markdown_path, report)):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text if text.endswith("\n") else text + "\n")
+    write_json(json_path, result)
+    markdown_path.parent.mkdir(parents=True, exist_ok=True)
+    markdown_path.write_text(report if report.endswith("\n") else report + "\n")

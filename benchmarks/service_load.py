@@ -88,7 +88,7 @@ if str(REPO / "benchmarks") not in sys.path:
 
 import zenoh  # noqa: E402
 
-from provenance import command_line, git_describe, machine, nproc  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import command_line, git_describe, machine, nproc, write_json  # noqa: E402 (benchmarks/ is put on the path just above)
 from eyesync.service.log import read_log  # noqa: E402
 from eyesync.service.zenoh_io import INPUT_TOPICS, ZenohOptions, free_port, key  # noqa: E402
 
@@ -918,7 +918,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"meta": meta, "runs": runs, "memory_run": memory_run, "checks": checks(runs, memory_run)}
     out = args.json or Path(DEFAULT_MEMORY_JSON if memory_s else DEFAULT_JSON)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    write_json(out, result)
     print(report(result))
     print(f"\nwrote {out}")
     return result

@@ -67,7 +67,7 @@ if str(REPO / "benchmarks") not in sys.path:
 
 import zenoh  # noqa: E402
 
-from provenance import command_line, git_describe, machine, nproc  # noqa: E402 (benchmarks/ is put on the path just above)
+from provenance import command_line, git_describe, machine, nproc, write_json  # noqa: E402 (benchmarks/ is put on the path just above)
 from service_load import Sampler, Service, _query_json, make_log, memory_figures, message_stream  # noqa: E402
 from eyesync.service.log import read_log  # noqa: E402
 from eyesync.service.messages import MAX_PAYLOAD_BYTES  # noqa: E402
@@ -678,7 +678,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"meta": meta, "run": r}
     result["checks"] = checks(r)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1, default=str) + "\n")
+    write_json(args.json, result, default=str)
     print(report(result))
     print(f"\nwrote {args.json}")
     return result

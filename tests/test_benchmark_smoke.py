@@ -117,3 +117,22 @@ def test_live_fold_benchmark_folds_every_frame(tmp_path):
         assert r["folded"] == r["frames"] > 50, name
         assert 0 < r["fold_ms"]["p50"] <= r["fold_ms"]["p99"] <= r["fold_ms"]["max"], name
     assert out["results"]["new line (from the board solution)"]["frames_that_continued_the_reference"] > 3
+
+
+def test_a_written_result_names_no_machine_folder(tmp_path):
+    """Committed results hold the runs' work folders (temporary), the repository and the data beside it:
+    ``provenance.write_json`` writes them as ``$TMPDIR/``, relative, and ``../shared/``."""
+    import tempfile
+
+    spec = importlib.util.spec_from_file_location("provenance", BENCHMARK.parent / "provenance.py")
+    provenance = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(provenance)
+    repo = BENCHMARK.parents[1]
+    result = {"log": str(Path(tempfile.gettempdir()) / "soak-x" / "r-0000.mcap"),
+              "stdout_tail": f"log {tempfile.gettempdir()}/soak-x; data {repo.parent / 'shared' / 'real'}",
+              "script": str(repo / "benchmarks" / "soak.py")}
+    out = tmp_path / "deep" / "r.json"
+    provenance.write_json(out, result)
+    got = json.loads(out.read_text())
+    assert got == {"log": "$TMPDIR/soak-x/r-0000.mcap", "stdout_tail": "log $TMPDIR/soak-x; data ../shared/real",
+                   "script": "benchmarks/soak.py"}
