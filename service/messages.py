@@ -542,18 +542,16 @@ def _joint_state_fast(payload: bytes) -> JointState | None:
     return None
 
 
-def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Many plainly valid, unnamed joint states at once: ``(stamps (B,) s, seqs (B,) int64, positions (B, n))``.
+def _plain_objects(payloads: list[bytes]) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
+    """The payloads decoded at once when each is plainly one object of three numeric fields ``stamp``, ``seq``
+    and one more: ``(objects, stamps (B,) s, seqs (B,) int64)``, stamps and seqs in range; else ``None``.
 
-    ``None`` when any one of them is not plainly valid: the caller then parses each (``parse``), with its
-    precise error. Whatever this accepts, ``parse`` accepts with the same values (it is only stricter): at
-    5x real time a joint state one at a time cost the live service's worker ~60 us, most of its time.
+    Booleans would pass as 1.0 / 0.0 and numeric strings as numbers in the arrays the callers build: no
+    "true", no "false", and no quote but those of the three keys (no string value, no name, no other field).
     """
     if not payloads or any(len(p) > MAX_PAYLOAD_BYTES for p in payloads):
         return None
     blob = b"[" + b",".join(payloads) + b"]"
-    # Booleans would pass as 1.0 / 0.0 and numeric strings as numbers below: no "true", no "false", and no
-    # quote but those of the three keys (no string value, no name, no other field).
     if b"true" in blob or b"false" in blob or blob.count(b'"') != 6 * len(payloads):
         return None
     try:
@@ -562,13 +560,30 @@ def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np
             return None  # a payload that was not one object ("1, 2" joins as two)
         stamps = np.array([o["stamp"] for o in objs], dtype=float)
         seqs = np.array([o["seq"] for o in objs])
+    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # nested, not objects
+        return None
+    if seqs.dtype != np.int64 or stamps.ndim != 1 or not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0:
+        return None  # NaN (a null) fails the comparison
+    return objs, stamps, seqs
+
+
+def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Many plainly valid, unnamed joint states at once: ``(stamps (B,) s, seqs (B,) int64, positions (B, n))``.
+
+    ``None`` when any one of them is not plainly valid: the caller then parses each (``parse``), with its
+    precise error. Whatever this accepts, ``parse`` accepts with the same values (it is only stricter): at
+    5x real time a joint state one at a time cost the live service's worker ~60 us, most of its time.
+    """
+    plain = _plain_objects(payloads)
+    if plain is None:
+        return None
+    objs, stamps, seqs = plain
+    try:
         positions = np.array([o["position"] for o in objs], dtype=float)
-    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # ragged, nested, not objects
+    except (KeyError, TypeError, ValueError):  # ragged, nested
         return None
-    if seqs.dtype != np.int64 or stamps.ndim != 1 or positions.ndim != 2 or not 0 < positions.shape[1] <= MAX_JOINTS:
+    if positions.ndim != 2 or not 0 < positions.shape[1] <= MAX_JOINTS or not np.all(np.isfinite(positions)):
         return None
-    if not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0 or not np.all(np.isfinite(positions)):
-        return None  # NaN (a null) fails both comparisons
     return stamps, seqs, positions
 
 
@@ -580,29 +595,20 @@ def line_detections_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray,
     whatever this accepts, ``parse`` accepts with the same values (a 10-minute log's 30k detections one at
     a time were most of its reading).
     """
-    if not payloads or any(len(p) > MAX_PAYLOAD_BYTES for p in payloads):
+    plain = _plain_objects(payloads)
+    if plain is None:
         return None
-    blob = b"[" + b",".join(payloads) + b"]"
-    # As joint_states_fast: no booleans, no quote but those of the three keys (no string, no other field).
-    if b"true" in blob or b"false" in blob or blob.count(b'"') != 6 * len(payloads):
-        return None
+    objs, stamps, seqs = plain
     try:
-        objs = orjson.loads(blob)
-        if len(objs) != len(payloads):
-            return None
-        stamps = np.array([o["stamp"] for o in objs], dtype=float)
-        seqs = np.array([o["seq"] for o in objs])
         lists = [o["points"] for o in objs]
         counts = np.array([len(x) for x in lists])
         points = np.array([q for x in lists for q in x], dtype=float)
-    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # ragged, nested, not objects
+    except (KeyError, TypeError, ValueError):  # ragged, nested, not lists
         return None
-    if seqs.dtype != np.int64 or stamps.ndim != 1 or points.ndim != 2 or points.shape[1] != 2:
+    if points.ndim != 2 or points.shape[1] != 2 or counts.min() < 2 or counts.max() > MAX_POINTS:
         return None
-    if counts.min() < 2 or counts.max() > MAX_POINTS or len(points) != counts.sum():
+    if len(points) != counts.sum() or not np.all(np.isfinite(points)):
         return None
-    if not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0 or not np.all(np.isfinite(points)):
-        return None  # NaN (a null) fails both comparisons
     return stamps, seqs, points, np.concatenate([[0], np.cumsum(counts)])
 
 
