@@ -284,18 +284,27 @@ def sigma_distances(a: dict, b: dict) -> dict:
     return out
 
 
-def solve_logs(log_dir: Path, out_dir: Path, timeout: float) -> dict:
-    """``eyesync solve`` of every log file of ``log_dir`` (it solves each file on its own): seconds, how many
-    Estimates it wrote, its exit status and stderr tail."""
+def _eyesync_solve(log_dir: Path, out_dir: Path, timeout: float, *options: str):
+    """``eyesync solve OPTIONS --out OUT_DIR`` of every log file of ``log_dir``, as a process: ``(the files,
+    the finished process or None when it ran past timeout, seconds)``."""
     files = sorted(str(p) for p in log_dir.glob("*.mcap"))
     t0 = time.time()
     try:
-        proc = subprocess.run([sys.executable, "-m", "eyesync.clients.cli", "solve", "--quiet", "--jobs", "1",
+        proc = subprocess.run([sys.executable, "-m", "eyesync.clients.cli", "solve", "--quiet", *options,
                                "--out", str(out_dir), *files], cwd=REPO, capture_output=True, text=True,
                               timeout=timeout, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
     except subprocess.TimeoutExpired:
-        return {"seconds": timeout, "exit": None, "estimates": 0, "files": len(files), "stderr_tail": "timed out"}
-    return {"seconds": time.time() - t0, "exit": proc.returncode, "files": len(files),
+        proc = None
+    return files, proc, time.time() - t0
+
+
+def solve_logs(log_dir: Path, out_dir: Path, timeout: float) -> dict:
+    """``eyesync solve`` of every log file of ``log_dir`` (it solves each file on its own): seconds, how many
+    Estimates it wrote, its exit status and stderr tail."""
+    files, proc, seconds = _eyesync_solve(log_dir, out_dir, timeout, "--jobs", "1")
+    if proc is None:
+        return {"seconds": seconds, "exit": None, "estimates": 0, "files": len(files), "stderr_tail": "timed out"}
+    return {"seconds": seconds, "exit": proc.returncode, "files": len(files),
             "estimates": len(list(out_dir.glob("*.json"))), "stderr_tail": (proc.stderr or "")[-2000:],
             "last_file_estimate": _load(out_dir / (Path(files[-1]).stem + ".json")) if files else None}
 
@@ -303,18 +312,13 @@ def solve_logs(log_dir: Path, out_dir: Path, timeout: float) -> dict:
 def solve_logs_joined(log_dir: Path, out_dir: Path, timeout: float) -> tuple[dict | None, float, str | None]:
     """``eyesync solve --join`` of every log file of ``log_dir``: the run's files as one log (its Estimate,
     seconds, and why there is none)."""
-    files = sorted(str(p) for p in log_dir.glob("*.mcap"))
-    t0 = time.time()
-    try:
-        proc = subprocess.run([sys.executable, "-m", "eyesync.clients.cli", "solve", "--quiet", "--join", "joined",
-                               "--out", str(out_dir), *files], cwd=REPO, capture_output=True, text=True,
-                              timeout=timeout, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
-    except subprocess.TimeoutExpired:
-        return None, time.time() - t0, f"not finished in {timeout:g} s"
+    _, proc, seconds = _eyesync_solve(log_dir, out_dir, timeout, "--join", "joined")
+    if proc is None:
+        return None, seconds, f"not finished in {timeout:g} s"
     got = _load(out_dir / "joined.json")
     if proc.returncode != 0 or got is None:
-        return None, time.time() - t0, f"exit {proc.returncode}: {proc.stderr[-500:]}"
-    return got, time.time() - t0, None
+        return None, seconds, f"exit {proc.returncode}: {proc.stderr[-500:]}"
+    return got, seconds, None
 
 
 def _load(path: Path) -> dict | None:
