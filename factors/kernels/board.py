@@ -13,7 +13,7 @@ from numba import njit
 from eyesync.factors.kernels.dh import dh_fk_jacobian
 from eyesync.factors.kernels.exposure import smooth_fit
 from eyesync.factors.kernels.line import robust_weight
-from eyesync.factors.kernels.small import matmul, matvec
+from eyesync.factors.kernels.small import adjoint, matmul, matvec
 
 
 @njit(cache=True)
@@ -91,6 +91,12 @@ def board_points(R, t, p_target, uv, theta, skew, pixel_sigma, robust, robust_k,
 
 
 @njit(cache=True)
+def _adjoint_of(T):
+    """``small.adjoint`` of a pose ``T`` (4, 4)."""
+    return adjoint(T[:3, :3], T[:3, 3])
+
+
+@njit(cache=True)
 def _inverse(T):
     """Inverse (4, 4) of a rigid transform: ``[R^T, -R^T t]``."""
     out = np.eye(4)
@@ -99,22 +105,6 @@ def _inverse(T):
             out[i, j] = T[j, i]
         out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
     return out
-
-
-@njit(cache=True)
-def _adjoint(T):
-    """GTSAM's ``Pose3.AdjointMap`` (6, 6) of ``T`` (4, 4) for twists ``[w, v]``: ``[[R, 0], [t^ R, R]]``."""
-    A = np.zeros((6, 6))
-    t0, t1, t2 = T[0, 3], T[1, 3], T[2, 3]
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = T[i, j]
-            A[3 + i, 3 + j] = T[i, j]
-    for j in range(3):
-        A[3, j] = -t2 * T[1, j] + t1 * T[2, j]
-        A[4, j] = t2 * T[0, j] - t0 * T[2, j]
-        A[5, j] = -t1 * T[0, j] + t0 * T[1, j]
-    return A
 
 
 @njit(cache=True)
@@ -150,8 +140,8 @@ def moving_board(stamps, positions, t, half_window, degree, dh, modified, T_last
         z = np.zeros((0, 0))
         return True, e, z, z, z, z, z, z, w2
     # between's d/d T_base_camera is -Ad(T_ct^-1); compose's d/d X is I, d/d T_base_flange is Ad(X^-1)
-    H_X = -matmul(J_ct, _adjoint(_inverse(T_ct)))
-    H_bf = matmul(H_X, _adjoint(_inverse(X)))
+    H_X = -matmul(J_ct, _adjoint_of(_inverse(T_ct)))
+    H_bf = matmul(H_X, _adjoint_of(_inverse(X)))
     J_q = np.empty((6, nj))
     for r in range(6):
         for j in range(nj):

@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit
 
 from eyesync.factors.kernels.line import _foot
+from eyesync.factors.kernels.small import adjoint
 
 
 @njit(cache=True)
@@ -185,12 +186,7 @@ def frame_points(pix, counts, bad, theta, skew, T, J, qdot, w, joint_cols, param
     for i in range(min(theta.shape[0] - 4, 5)):
         dist[i] = theta[4 + i]
     xy = undistort_points(u, v, theta[0], theta[1], theta[2], theta[3], skew, dist, 50, 1e-14)
-    T_cam = np.empty((M, 4, 4))
-    for m in range(M):
-        for i in range(4):
-            for k in range(4):
-                T_cam[m, i, k] = (T[m, i, 0] * X[0, k] + T[m, i, 1] * X[1, k] + T[m, i, 2] * X[2, k]
-                                  + T[m, i, 3] * X[3, k])
+    T_cam = _times(T, X)
     rays = np.empty((P, 3))
     p_out = np.empty((P, 3))
     R = np.empty((P, 3, 3))
@@ -258,18 +254,14 @@ def pixels_per_metre(fx, R, cc, depth, nrm, normal, offset, E):
 
 
 @njit(cache=True)
-def _adjoint(R, t):
-    """``Pose3.AdjointMap`` (6, 6) of ``[R, t]``: ``[[R, 0], [t^ R, R]]``."""
-    A = np.zeros((6, 6))
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = R[i, j]
-            A[3 + i, 3 + j] = R[i, j]
-    for j in range(3):  # t^ R: rows t x R[:, j]
-        A[3, j] = t[1] * R[2, j] - t[2] * R[1, j]
-        A[4, j] = t[2] * R[0, j] - t[0] * R[2, j]
-        A[5, j] = t[0] * R[1, j] - t[1] * R[0, j]
-    return A
+def _times(T, X):
+    """``T[m] @ X`` (M, 4, 4) of poses ``T`` (M, 4, 4) and one ``X`` (4, 4), written out."""
+    out = np.empty((T.shape[0], 4, 4))
+    for m in range(T.shape[0]):
+        for i in range(4):
+            for k in range(4):
+                out[m, i, k] = T[m, i, 0] * X[0, k] + T[m, i, 1] * X[1, k] + T[m, i, 2] * X[2, k] + T[m, i, 3] * X[3, k]
+    return out
 
 
 @njit(cache=True)
@@ -283,12 +275,7 @@ def frame_cameras(X, da, T_bf, image):
     for i in range(4):
         XR[i, 0] = X[i, 0] * ca + X[i, 1] * sa
         XR[i, 1] = -X[i, 0] * sa + X[i, 1] * ca
-    T_cam = np.empty((M, 4, 4))
-    for m in range(M):
-        for i in range(4):
-            for k in range(4):
-                T_cam[m, i, k] = (T_bf[m, i, 0] * XR[0, k] + T_bf[m, i, 1] * XR[1, k] + T_bf[m, i, 2] * XR[2, k]
-                                  + T_bf[m, i, 3] * XR[3, k])
+    T_cam = _times(T_bf, XR)
     Rt = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
@@ -303,4 +290,4 @@ def frame_cameras(X, da, T_bf, image):
         starts[image[p] + 1] += 1
     for m in range(M):
         starts[m + 1] += starts[m]
-    return T_cam, _adjoint(Rt, ti), _adjoint(Rz, np.zeros(3)), starts
+    return T_cam, adjoint(Rt, ti), adjoint(Rz, np.zeros(3)), starts

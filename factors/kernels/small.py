@@ -77,3 +77,18 @@ def cho_solve(L, B):
 def spd_inverse(S):
     """``S^-1`` of a symmetric positive definite ``S`` (n, n) by Cholesky."""
     return cho_solve(cholesky(S), np.eye(S.shape[0]))
+
+
+@njit(cache=True)
+def adjoint(R, t):
+    """GTSAM's ``Pose3.AdjointMap`` (6, 6) of ``[R (3, 3), t (3,)]`` for twists ``[w, v]``: ``[[R, 0], [t^ R, R]]``."""
+    A = np.zeros((6, 6))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = R[i, j]
+            A[3 + i, 3 + j] = R[i, j]
+    for j in range(3):  # t^ R: rows t x R[:, j]
+        A[3, j] = t[1] * R[2, j] - t[2] * R[1, j]
+        A[4, j] = t[2] * R[0, j] - t[0] * R[2, j]
+        A[5, j] = t[0] * R[1, j] - t[1] * R[0, j]
+    return A
