@@ -24,13 +24,15 @@ from eyesync.factors.line_factor import _se3_inverse, adjoint
 def moving_board_residual(uv, p_target, joints, *, stamp: float, robot: Robot, params, X: gtsam.Pose3,
                           T_base_target: gtsam.Pose3, dt: float, c, theta, skew: float, pixel_sigma: float = 1.0,
                           robust: str = "none", robust_k: float = 3.0, jacobians: bool = False,
-                          compiled: bool = True):
+                          compiled: bool = True, half_window: int | None = None):
     """Residual (2N,) and Jacobians: "X", "T_base_target" (2N, 6), "dt" (2N, 1), "c" (2N, m), "theta", "q" (2N, 6).
 
     ``compiled``: the corners by ``factors.kernels.board`` (one call instead of ~70 numpy calls per
-    linearization); ``False``: ``board_residual``, the reference.
+    linearization); ``False``: ``board_residual``, the reference. ``half_window``: the exposure fit's
+    (``factors.exposure.fit_half_window`` of the joint stamps when None; a factor finds it once).
     """
-    half_window = fit_half_window(joints[0])
+    if half_window is None:
+        half_window = fit_half_window(joints[0])
     if compiled and isinstance(robot, Robot) and len(joints[0]) >= 2 * half_window:
         return _moving_board_compiled(uv, p_target, joints, stamp + dt, robot, params, X, T_base_target, c, theta,
                                       skew, pixel_sigma, robust, robust_k, jacobians, half_window)
@@ -105,8 +107,8 @@ def _board_compiled(uv, p_target, X: gtsam.Pose3, T_base_flange: np.ndarray, T_b
                "theta": J_theta}
 
 
-def _error(uv, p_target, joints, stamp, robot, params, theta_fixed, skew, keys, has_c, has_theta, sigma, robust,
-           robust_k, this, values, H):
+def _error(uv, p_target, joints, half_window, stamp, robot, params, theta_fixed, skew, keys, has_c, has_theta,
+           sigma, robust, robust_k, this, values, H):
     X, T_bt = values.atPose3(keys[0]), values.atPose3(keys[1])
     dt = float(values.atVector(keys[2])[0])
     i = 3
@@ -117,7 +119,7 @@ def _error(uv, p_target, joints, stamp, robot, params, theta_fixed, skew, keys, 
     theta = values.atVector(keys[i]) if has_theta else theta_fixed
     e, J = moving_board_residual(uv, p_target, joints, stamp=stamp, robot=robot, params=params, X=X,
                                  T_base_target=T_bt, dt=dt, c=c, theta=theta, skew=skew, pixel_sigma=sigma,
-                                 robust=robust, robust_k=robust_k, jacobians=H is not None)
+                                 robust=robust, robust_k=robust_k, jacobians=H is not None, half_window=half_window)
     if H is not None:
         H[0], H[1], H[2] = (np.asfortranarray(J[k]) for k in ("X", "T_base_target", "dt"))
         i = 3
@@ -147,7 +149,7 @@ def moving_board_factor(uv, p_target, joints: tuple[np.ndarray, np.ndarray], *, 
                                      theta=theta, skew=skew, jacobians=True)
         cov += joint_sigma**2 * J["w2"] * J["q"] @ J["q"].T
     noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-    fn = partial(_error, uv, p_target, joints, float(stamp), robot, tuple(params) if key_c is not None else (),
+    fn = partial(_error, uv, p_target, joints, fit_half_window(joints[0]), float(stamp), robot, tuple(params) if key_c is not None else (),
                  np.asarray(theta, float), float(skew), keys, key_c is not None, key_theta is not None,
                  pixel_sigma, robust, robust_k)
     return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), fn)
