@@ -347,6 +347,7 @@ class EyesyncService:
             if accept_setup(self.setup, msg):  # the rules the batch solver's Estimator applies (messages.py)
                 check_setup(msg)  # service/plausibility.py
                 self.setup = msg
+                self._drop_joints_unlike(msg.robot)
         else:
             if isinstance(msg, JointState):
                 if self.setup is not None:
@@ -358,6 +359,21 @@ class EyesyncService:
             check_seq(topic, msg, self._seqs[topic])
             self._clock.accepted(msg)
         return msg
+
+    def _drop_joints_unlike(self, robot) -> None:
+        """Joint states taken before the Setup (their channel and the Setup's are not ordered) that do not fit
+        its robot leave the live window, refused as ``wrong_length``: one hostile 1-angle state first had made
+        every later one fail there (``ValueError``, counted as internal errors). The batch solver's Estimator
+        refuses them by its own rule at the Setup."""
+        n = self._joints.n_joints
+        if robot is None or n in (None, robot.n_joints):
+            return
+        dropped = len(self._joints)
+        self._joints = JointWindow(self.cfg.joint_window)
+        self._accepted["joint_states"] -= dropped
+        for _ in range(dropped):
+            self.rejections.add("joint_states", MessageError(
+                "wrong_length", f"joint_states: {n} angles, taken before the Setup, whose robot has {robot.n_joints}"))
 
     def _ingest(self, topic: str, payload: bytes, t_ns: int, log_it: bool = True) -> bool:
         """Validate, log, and hand one message to the live state and the batch solver."""

@@ -208,3 +208,37 @@ def test_line_detections_in_bulk_are_those_taken_one_at_a_time():
 
     clean = [messages[i][1] for i in lines[:5]]
     assert accept_line_batch(clean, single.setup, single._clock, SeqWindow(None)) is not None  # noqa: SLF001
+
+
+def test_a_joint_state_unlike_the_robot_taken_before_the_setup_is_refused_when_it_comes(tmp_path):
+    """Joint states and the Setup travel apart (a channel, a callback): a 1-angle state taken first had made
+    every later 6-angle one fail in the live window. At the Setup it is refused (wrong_length), the rest go in."""
+    import time
+
+    import zenoh
+
+    from eyesync.service.server import EyesyncService, ServiceConfig
+    from eyesync.service.zenoh_io import ZenohOptions, free_port, key
+    from eyesync.simdata.board import BoardScenario, simulate_board
+
+    sim = simulate_board(BoardScenario(n_views=3, seed=1))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = ServiceConfig(robot="jw", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path)
+    with EyesyncService(cfg) as service, zenoh.open(ZenohOptions(connect=[endpoint]).config()) as s:
+        time.sleep(0.3)
+        pub = s.declare_publisher(key("eyesync", "jw", "joint_states"), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub.put(_payload(100.0, 0, q=(0.1,)))
+        deadline = time.monotonic() + 10
+        while service.status()["accepted"]["joint_states"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        s.put(key("eyesync", "jw", "setup"), json.dumps(sim.setup).encode())
+        while service.setup is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for i in range(1, 201):
+            pub.put(_payload(100.0 + 0.001 * i, i))
+        while service.status()["received"]["joint_states"] < 201 and time.monotonic() < deadline + 20:
+            time.sleep(0.05)
+        status = service.status()
+    assert status["internal_errors"] == {}
+    assert status["rejected"]["by_reason"] == {"wrong_length": 1}
+    assert status["accepted"]["joint_states"] == 200

@@ -154,6 +154,11 @@ def test_fuzz_malformed_messages_counted_and_estimate_unchanged(tmp_path, board_
         good = board_sim.messages
         step = len(bad) // len(good) + 1
         pubs = {}
+        # The Setup first, and taken: joint states and the Setup travel apart (a channel, a callback), and
+        # what comes before the Setup is judged by other rules (tests/test_joint_batch.py).
+        assert good[0][0] == "setup"
+        s.put(key("eyesync", "fz", "setup"), json.dumps(good[0][2]).encode())
+        assert wait_for(lambda: service.setup is not None)
         for j, (topic, _, payload) in enumerate(good):
             pubs.setdefault(topic, s.declare_publisher(key("eyesync", "fz", topic),
                                                        congestion_control=zenoh.CongestionControl.BLOCK))
@@ -166,7 +171,7 @@ def test_fuzz_malformed_messages_counted_and_estimate_unchanged(tmp_path, board_
         # match) and is validated like any other message.
         s.put("eyesync/other/joint_states", b"{}")
         s.put("eyesync/*/joint_states", b"{}")
-        total = len(good) + len(bad) + 1
+        total = len(good) + 1 + len(bad) + 1  # the Setup twice
         assert wait_for(lambda: sum(service._received.values()) == total and service._queue.empty(), timeout=60)
         n_cam = sum(1 for t, _, _ in good if t == "camera/target")
         assert wait_for(lambda: service.latest is not None and service.latest["stats"]["target_detections"] == n_cam)
