@@ -41,7 +41,7 @@ import zenoh
 
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kernels import load_cached
-from eyesync.service.estimator import EstimatorConfig
+from eyesync.service.estimator import MAX_EARLY_JOINT_STATES, EstimatorConfig
 from eyesync.service.foxglove import EstimateLogger
 from eyesync.service.frame_ledger import BatchRef, FrameLedger
 from eyesync.service.identity import ALIVE, SecondServiceWatch, ServiceIdentity, refuse_second, setup_sha256
@@ -167,6 +167,7 @@ class EyesyncService:
         self.setup: Setup | None = None
         self._seqs = {t: SeqWindow() for t in INPUT_TOPICS if t != "setup"}
         self._joints = JointWindow(cfg.joint_window)
+        self._early_joints: list[tuple] = []  # (JointState, payload, arrival ns) before the Setup: judged at it
         self._clock = RobotClock()  # the last joint state's stamp: plausible stamps lie near it
         # (window size when measured, s): the joint sampling step; 1 ms, a conservative guess, until measured
         self._joint_step = (0, 1e-3)
@@ -347,33 +348,41 @@ class EyesyncService:
             if accept_setup(self.setup, msg):  # the rules the batch solver's Estimator applies (messages.py)
                 check_setup(msg)  # service/plausibility.py
                 self.setup = msg
-                self._drop_joints_unlike(msg.robot)
+        elif isinstance(msg, JointState) and self.setup is None:
+            self._clock.check(msg, None)
+            if len(self._early_joints) >= MAX_EARLY_JOINT_STATES:
+                raise MessageError("before_setup", f"joint_states: more than {MAX_EARLY_JOINT_STATES} before "
+                                                   f"the Setup; the robot's joints are not known yet")
+            self._clock.accepted(msg)
         else:
             if isinstance(msg, JointState):
-                if self.setup is not None:
-                    msg = joint_state_in_robot_order(msg, self.setup.robot)
-                elif msg.name is None and self._joints.n_joints not in (None, len(msg.position)):
-                    raise MessageError("wrong_length", f"joint_states: position has {len(msg.position)} angles, "
-                                                       f"the joint states before it {self._joints.n_joints}")
+                msg = joint_state_in_robot_order(msg, self.setup.robot)
             self._clock.check(msg, self.setup)
             check_seq(topic, msg, self._seqs[topic])
             self._clock.accepted(msg)
         return msg
 
-    def _drop_joints_unlike(self, robot) -> None:
-        """Joint states taken before the Setup (their channel and the Setup's are not ordered) that do not fit
-        its robot leave the live window, refused as ``wrong_length``: one hostile 1-angle state first had made
-        every later one fail there (``ValueError``, counted as internal errors). The batch solver's Estimator
-        refuses them by its own rule at the Setup."""
-        n = self._joints.n_joints
-        if robot is None or n in (None, robot.n_joints):
-            return
-        dropped = len(self._joints)
-        self._joints = JointWindow(self.cfg.joint_window)
-        self._accepted["joint_states"] -= dropped
-        for _ in range(dropped):
-            self.rejections.add("joint_states", MessageError(
-                "wrong_length", f"joint_states: {n} angles, taken before the Setup, whose robot has {robot.n_joints}"))
+    def _judge_early_joints(self, log_it: bool) -> None:
+        """Joint states taken before the Setup (their channel and the Setup's are not ordered), held unjudged,
+        judged now as after the Setup: the good ones logged (after the Setup), with the batch solver and in
+        the live window, the others refused by reason. The first pre-Setup state's length had set the one
+        every later state must have: one hostile 1-angle state first got every good one refused."""
+        early, self._early_joints = self._early_joints, []
+        for js, payload, t_ns in early:
+            try:
+                js = joint_state_in_robot_order(js, self.setup.robot)
+                self._clock.check(js, self.setup)
+                check_seq("joint_states", js, self._seqs["joint_states"])
+                self._clock.accepted(js)
+            except MessageError as err:
+                self.rejections.add("joint_states", err)
+                continue
+            self._accepted["joint_states"] += 1
+            if log_it and self._logp is not None:
+                self._last_log_ns = max(t_ns, self._last_log_ns)
+                self._log_out.append(("joint_states", payload, self._last_log_ns))
+            self._outbox.append(("joint_states", payload))
+            self._joints.add(js.stamp, js.position)
 
     def _ingest(self, topic: str, payload: bytes, t_ns: int, log_it: bool = True) -> bool:
         """Validate, log, and hand one message to the live state and the batch solver."""
@@ -387,6 +396,9 @@ class EyesyncService:
         except MessageError as err:
             self.rejections.add(topic, err)
             return False
+        if isinstance(msg, JointState) and self.setup is None:
+            self._early_joints.append((msg, payload, t_ns))  # judged when the Setup comes
+            return True
         self._accepted[topic] += 1
         if log_it and self._logp is not None:
             # Camera messages are stamped when Zenoh hands them over, joint states when the worker takes
@@ -397,8 +409,9 @@ class EyesyncService:
         index = self._relin.forwarded + len(self._outbox)
         self._outbox.append((topic, payload))
         if isinstance(msg, JointState):
-            if self.setup is not None or msg.name is None:  # named ones before the Setup: the batch solver maps
-                self._joints.add(msg.stamp, msg.position)   # them once it has the Setup; the live fold does without
+            self._joints.add(msg.stamp, msg.position)
+        elif isinstance(msg, Setup) and self._early_joints:
+            self._judge_early_joints(log_it)
         elif topic.startswith("camera/"):
             self._batch_new_data = True
             if isinstance(msg, LineDetection):
@@ -620,10 +633,8 @@ class EyesyncService:
         common case: ``plausibility.accept_joint_batch``), else one at a time (each with its own verdict)."""
         robot = self.setup.robot if self.setup is not None else None
         parsed = None
-        if self._relin.pending_bytes <= self.cfg.handover_bytes and (self.setup is None or robot is not None):
-            # before the Setup: as long as the joint states before them
-            n = robot.n_joints if robot is not None else self._joints.n_joints
-            parsed = accept_joint_batch(payloads, self.setup, n, self._clock, self._seqs["joint_states"])
+        if self._relin.pending_bytes <= self.cfg.handover_bytes and robot is not None:
+            parsed = accept_joint_batch(payloads, self.setup, robot.n_joints, self._clock, self._seqs["joint_states"])
         if parsed is None:
             for p in payloads:
                 try:
@@ -660,6 +671,10 @@ class EyesyncService:
         """The last batch solve of everything: the final Estimate equals ``eyesync solve`` of the log."""
         self._forward()
         if self.setup is None:
+            for _ in self._early_joints:  # counted, so received = accepted + rejected also here
+                self.rejections.add("joint_states", MessageError(
+                    "before_setup", "joint_states: no Setup came, so the robot's joints stayed unknown"))
+            self._early_joints = []
             return
         t_end = time.monotonic() + self.cfg.final_solve_timeout
         if self._relin.busy:
@@ -876,6 +891,8 @@ class EyesyncService:
                 "received": dict(self._received),
                 "accepted": dict(self._accepted),
                 "rejected": self.rejections.as_dict(),
+                # taken before the Setup, judged when it comes (neither accepted nor rejected yet)
+                "held_before_setup": {"joint_states": len(self._early_joints)},
                 "dropped_queue_full": self._dropped,
                 "queue_depth": self._queue.qsize(),
                 "queue_bytes": self._queued_bytes,

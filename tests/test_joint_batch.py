@@ -242,3 +242,50 @@ def test_a_joint_state_unlike_the_robot_taken_before_the_setup_is_refused_when_i
     assert status["internal_errors"] == {}
     assert status["rejected"]["by_reason"] == {"wrong_length": 1}
     assert status["accepted"]["joint_states"] == 200
+
+
+def test_joint_states_before_the_setup_are_judged_when_it_comes_not_by_the_first_of_them(tmp_path):
+    """A hostile 1-angle joint state first, then good 6-angle ones, all before the Setup: the first had set
+    the length every later one must have, so the good ones were refused (lost) until the Setup. Now all are
+    held unjudged (logged, with the batch solver) and judged at the Setup as the batch solver's Estimator
+    judges them: the hostile one refused (wrong_length), the good ones in the live window, a duplicate
+    refused."""
+    import time
+
+    import zenoh
+
+    from eyesync.service.log import read_log
+    from eyesync.service.server import EyesyncService, ServiceConfig
+    from eyesync.service.zenoh_io import ZenohOptions, free_port, key
+    from eyesync.simdata.board import BoardScenario, simulate_board
+
+    sim = simulate_board(BoardScenario(n_views=3, seed=1))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = ServiceConfig(robot="jh", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path)
+    with EyesyncService(cfg) as service, zenoh.open(ZenohOptions(connect=[endpoint]).config()) as s:
+        time.sleep(0.3)
+        pub = s.declare_publisher(key("eyesync", "jh", "joint_states"), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub.put(_payload(100.0, 0, q=(0.1,)))
+        for i in range(1, 101):
+            pub.put(_payload(100.0 + 0.001 * i, i))
+        pub.put(_payload(100.0 + 0.001 * 100, 100))  # a duplicate: refused at the Setup, as the Estimator does
+        deadline = time.monotonic() + 20
+        while service.status()["received"]["joint_states"] < 102 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        before = service.status()
+        s.put(key("eyesync", "jh", "setup"), json.dumps(sim.setup).encode())
+        while service.setup is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        status = service.status()
+        live = len(service._joints)  # noqa: SLF001 - the live window is what the fold reads
+    assert before["rejected"]["total"] == 0 and before["accepted"]["joint_states"] == 0  # nothing judged yet
+    assert before["held_before_setup"] == {"joint_states": 102}
+    assert status["held_before_setup"] == {"joint_states": 0}
+    assert status["internal_errors"] == {}
+    assert status["rejected"]["by_reason"] == {"wrong_length": 1, "duplicate": 1}
+    assert status["accepted"]["joint_states"] == 100
+    assert live == 100
+    logged = [r for p in sorted(tmp_path.glob("jh-*.mcap")) for r in read_log(p)]
+    assert logged[0].topic == "setup"  # the held states are logged after the Setup that judged them
+    assert sum(r.topic == "joint_states" for r in logged) == 100
