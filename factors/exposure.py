@@ -94,7 +94,9 @@ def fit_half_window(stamps: np.ndarray) -> int:
         return MIN_HALF_WINDOW
     m = min(K - 1, 64)
     a = (K - 1 - m) // 2
-    return half_window_for_step(float(np.median(np.diff(stamps[a:a + m + 1]))))
+    steps = np.diff(stamps[a:a + m + 1])
+    steps.sort()  # the median as np.median gives it (~10x its cost: the live fold asks at every frame)
+    return half_window_for_step(float(0.5 * (steps[(m - 1) // 2] + steps[m // 2])))
 
 
 def smooth_joints(stamps: np.ndarray, positions: np.ndarray, t: np.ndarray, half_window: int | None = None,

@@ -173,21 +173,21 @@ class FrameLedger:
             return True
         return False
 
-    def folded(self, frames: list[Frame], *, used: int, waiting: int, now_ns: int) -> None:
-        """The live fold of ``frames`` (from ``take_ready``) used ``used`` of them and left ``waiting``.
-
-        Which ones it left is not known: when it left any, all wait for a batch solve (credited late, never early).
-        """
-        self.counts["folded"] += used
-        self.counts["waiting_for_batch"] += waiting
-        if self.batch is not None:
-            self.live_overlap += sum(f.index < self.batch.n_messages for f in frames)
-        for f in frames:
-            if waiting:
-                self._hold(f, now_ns)
-            else:
+    def folded(self, frames: list[Frame], *, kept, now_ns: int) -> None:
+        """The live fold of ``frames`` (from ``take_ready``) used those at positions ``kept`` (a sequence of
+        ints); the others wait for a batch solve. (It had said only how many: when it left one, all waited,
+        credited a batch solve later, ~1-2 s: 16 frames are folded at once when catching up.)"""
+        kept = set(kept)
+        self.counts["folded"] += len(kept)
+        self.counts["waiting_for_batch"] += len(frames) - len(kept)
+        if self.batch is not None:  # of those now in the live estimate
+            self.live_overlap += sum(frames[i].index < self.batch.n_messages for i in kept)
+        for i, f in enumerate(frames):
+            if i in kept:
                 f.state = LIVE
                 self._due.append((f.arrival_ns, f))
+            else:
+                self._hold(f, now_ns)
         self._join_adoption(frames)
 
     def not_folded(self, frames: list[Frame], now_ns: int) -> None:
@@ -228,10 +228,10 @@ class FrameLedger:
         a.overlap += sum(f.index < a.batch.n_messages for f in chunk)
         return chunk
 
-    def refolded(self, frames: list[Frame], *, used: int, waiting: int) -> None:
-        """The refold of ``frames`` (from ``next_refold``) into the answer being adopted."""
-        if not waiting and used:
-            self.adoption.into.update(f.index for f in frames)
+    def refolded(self, frames: list[Frame], *, kept) -> None:
+        """The refold of ``frames`` (from ``next_refold``) into the answer being adopted used those at
+        positions ``kept``."""
+        self.adoption.into.update(frames[i].index for i in kept)
 
     def finish_adoption(self, now_ns: int, *, requeue: bool = False) -> Adoption:
         """The answer being adopted replaces the batch answer and the live estimate: its frames are due.

@@ -166,12 +166,21 @@ class LineAnchor:
         return self.state.n_cal
 
 
-@dataclass
+@dataclass(frozen=True)
 class FrameFold:
-    """The result of folding frames in: how many were used, how many must wait for a batch solve."""
+    """The result of folding ``n`` frames in: ``kept``, the positions (in the list folded) of those used;
+    the others wait for a batch solve (off the reference, too few points inside it)."""
 
-    used: int
-    waiting: int
+    n: int
+    kept: tuple[int, ...] = ()
+
+    @property
+    def used(self) -> int:
+        return len(self.kept)
+
+    @property
+    def waiting(self) -> int:
+        return self.n - len(self.kept)
 
 
 class IncrementalLine:
@@ -216,13 +225,13 @@ class IncrementalLine:
         a = self.anchor
         st = a.state
         if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
-            return FrameFold(0, len(dets))
+            return FrameFold(len(dets))
         system = dataclasses.replace(a.system, images=None, joints=joints)
         theta = st.theta if st.theta is not None else a.theta
         pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
         p2 = system.plane.to_2d(pts.p)
         if self.curve is None and not self._start_reference(p2):
-            return FrameFold(0, len(dets))
+            return FrameFold(len(dets))
         foot = self._continue_reference(p2)
         system.curve = self.curve
         images, foot = line_images_from(pts, system.plane, self.curve, theta, a.skew,
@@ -234,7 +243,7 @@ class IncrementalLine:
         counts = np.bincount(images.image[inside], minlength=images.n_images)
         keep = np.flatnonzero(counts >= _MIN_POINTS)
         if len(keep) == 0:
-            return FrameFold(0, len(dets))
+            return FrameFold(len(dets))
         sel = inside & (counts >= _MIN_POINTS)[images.image]  # the points of the images kept (np.isin: ~40 us)
         system.images = images.points(sel, keep)
         system.seed_foot_points(s[sel])  # found above: the evaluation needs no KD-tree search
@@ -248,7 +257,7 @@ class IncrementalLine:
         self.eta[:c] += ln.eta_cal
         self.eta[c:] += ln.eta_w
         self.frames += len(keep)
-        return FrameFold(len(keep), len(dets) - len(keep))
+        return FrameFold(len(dets), tuple(keep.tolist()))
 
     def _start_reference(self, p2: np.ndarray) -> bool:
         """A first reference through points (P, 2): a quadratic along their main axis (the anchor had no line)."""
@@ -476,8 +485,8 @@ def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
     use (and ``live``, if given, has not folded yet); those whose joint states have all arrived
     (``joints_after`` samples past ``stamp + dt``, the service's rule) are folded, ``REFOLD_CHUNK`` at a
     time as the service would, the oldest first, until ``time.perf_counter()`` passes ``deadline``.
-    Returns the updater and the indices folded now (the service folds the others: those whose joint
-    states had not come, and those past the deadline).
+    Returns the updater and the indices folded into it now (the service folds the others: those whose joint
+    states had not come, those past the deadline, and those the fold left).
     """
     live = IncrementalLine(anchor) if live is None else live
     stamps = joints[0]
@@ -486,8 +495,10 @@ def refold_at(anchor: LineAnchor, frames: list[tuple[int, LineDetection]],
         return live, []
     lag = anchor.state.dt + joints_after(step) * step
     ready = sorted((f for f in frames if f[1].stamp + lag <= stamps[-1]), key=lambda f: f[0])
-    done = 0
+    done, folded = 0, []
     while done < len(ready) and time.perf_counter() < deadline:
-        live.fold([d for _, d in ready[done:done + REFOLD_CHUNK]], joints)
+        chunk = ready[done:done + REFOLD_CHUNK]
+        fold = live.fold([d for _, d in chunk], joints)
+        folded += [chunk[k][0] for k in fold.kept]  # those it left wait for the service (its fold leaves them too)
         done += REFOLD_CHUNK
-    return live, [i for i, _ in ready[:done]]
+    return live, folded

@@ -733,7 +733,7 @@ class EyesyncService:
         dt_s = time.perf_counter() - t0
         for _ in ready:
             self._frame_update_s.append(dt_s / len(ready))
-        ledger.folded(ready, used=fold.used, waiting=fold.waiting, now_ns=now_ns)
+        ledger.folded(ready, kept=fold.kept, now_ns=now_ns)
         self._dirty = True
 
     def _relinearize_live_if_diverged(self) -> None:
@@ -816,7 +816,7 @@ class EyesyncService:
             chunk = self._ledger.next_refold(REFOLD_CHUNK)
             try:
                 fold = self._fold(chunk, taking.live)
-                self._ledger.refolded(chunk, used=fold.used, waiting=fold.waiting)
+                self._ledger.refolded(chunk, kept=fold.kept)
             except EyesyncError as err:
                 with self._lock:
                     self._last_error = f"live update: {err}"

@@ -13,21 +13,22 @@ def _frames(ledger, stamps, first_index=0, arrival_ns=0):
     return [ledger.line_frame(f"det{i}", t, first_index + i, arrival_ns + i) for i, t in enumerate(stamps)]
 
 
-def _fold_live(ledger, joints_until, now_ns=0, used=None, waiting=0):
-    """Place, take and fold (as the service does) everything ready; returns the frames folded."""
+def _fold_live(ledger, joints_until, now_ns=0, kept=None):
+    """Place, take and fold (as the service does) everything ready, the fold using those at positions
+    ``kept`` (default all); returns the frames folded."""
     ledger.place(joints_until, LAG, now_ns, max_wait_s=1.0)
     ready = ledger.take_ready(16)
     if ready:
-        ledger.folded(ready, used=len(ready) - waiting if used is None else used, waiting=waiting, now_ns=now_ns)
+        ledger.folded(ready, kept=range(len(ready)) if kept is None else kept, now_ns=now_ns)
     return ready
 
 
 def _adopt(ledger, batch, done=(), final=False, refold_waiting=0, now_ns=0):
-    """Adopt ``batch``: begin, refold everything (the fold leaving ``refold_waiting`` per chunk), finish."""
+    """Adopt ``batch``: begin, refold everything (the fold leaving the last ``refold_waiting`` of each chunk), finish."""
     a = ledger.begin_adoption(batch, done=set(done), final=final)
     while a.redo:
         chunk = ledger.next_refold(12)
-        ledger.refolded(chunk, used=len(chunk) - refold_waiting, waiting=refold_waiting)
+        ledger.refolded(chunk, kept=range(len(chunk) - refold_waiting))
     return ledger.finish_adoption(now_ns)
 
 
@@ -49,7 +50,7 @@ def test_waiting_ready_folding_live_and_credited_once():
     assert (f.state, g.state) == (READY, WAITING) and ledger.oldest_ready_ns == 5 and ledger.n_ready == 1
     taken = ledger.take_ready(16)
     assert taken == [f] and f.state == FOLDING and not ledger.due  # not in an estimate before its fold
-    ledger.folded(taken, used=1, waiting=0, now_ns=5)
+    ledger.folded(taken, kept=[0], now_ns=5)
     assert f.state == LIVE and ledger.due and ledger.counts["folded"] == 1
     assert ledger.published() == [7] and ledger.published() == []  # once
     assert ledger.status(10)["waiting_for_joints"] == 1 and ledger.status(10)["held_for_batch"] == 0
@@ -60,7 +61,7 @@ def test_a_frame_the_fold_left_is_held_and_credited_only_by_a_batch_that_used_it
     ledger.begin_adoption(BatchRef(0, -np.inf))  # a board-only anchor (no line frame in it)
     ledger.finish_adoption(0)
     fs = _frames(ledger, [1.0, 1.1], first_index=5, arrival_ns=100)
-    _fold_live(ledger, 2.0, now_ns=3 * S, used=0, waiting=2)  # past the board-only anchor's frame limit
+    _fold_live(ledger, 2.0, now_ns=3 * S, kept=[])  # past the board-only anchor's frame limit
     assert [f.state for f in fs] == [HELD, HELD]
     assert ledger.counts["waiting_for_batch"] == 2  # the service asks for a batch solve early on a change
     assert ledger.published() == []  # the next publish (of the live estimate) does not include them
@@ -72,12 +73,15 @@ def test_a_frame_the_fold_left_is_held_and_credited_only_by_a_batch_that_used_it
     assert ledger.published() == [] and ledger.status(4 * S)["held_for_batch"] == 0
 
 
-def test_a_partial_fold_holds_every_frame_of_it():
-    """The fold tells how many it used, not which: none of them is credited before a batch answer."""
+def test_a_partial_fold_credits_the_frames_it_used_and_holds_the_one_it_left():
+    """The fold names the frames it used: they are credited at the next publish, the one it left waits for a
+    batch answer (when the fold said only how many, all three waited: ~1-2 s for one frame off the curve)."""
     ledger = FrameLedger()
-    _frames(ledger, [1.0, 1.1, 1.2], arrival_ns=1)
-    _fold_live(ledger, 2.0, used=2, waiting=1)
-    assert ledger.counts["folded"] == 2 and ledger.published() == [] and ledger.status(0)["held_for_batch"] == 3
+    fs = _frames(ledger, [1.0, 1.1, 1.2], arrival_ns=1)
+    _fold_live(ledger, 2.0, kept=[0, 2])
+    assert [f.state for f in fs] == [LIVE, HELD, LIVE]
+    assert ledger.counts["folded"] == 2 and ledger.counts["waiting_for_batch"] == 1
+    assert sorted(ledger.published()) == [1, 3] and ledger.status(0)["held_for_batch"] == 1
 
 
 def test_not_placed_in_time_and_no_live_estimate_hold_the_frame():
@@ -104,7 +108,7 @@ def test_a_first_answer_switched_in_at_once_gives_its_frames_back_to_the_live_fo
     assert [f.state for f in held] == [READY, LIVE, READY] and ledger.published() == [1]
     taken = ledger.take_ready(16)
     assert taken == [held[0], held[2], newer[0]]  # the oldest first
-    ledger.folded(taken, used=3, waiting=0, now_ns=3)
+    ledger.folded(taken, kept=range(3), now_ns=3)
     assert sorted(ledger.published()) == [0, 2, 3] and ledger.status(3)["held_for_batch"] == 0
 
 
@@ -140,13 +144,13 @@ def test_adoption_in_steps_with_frames_folded_live_meanwhile():
     a = ledger.begin_adoption(BatchRef(30, 1.105))  # used frames 10-20 (stamp <= 1.105); 19 are left
     assert [f.index for f in a.redo] == list(range(21, 40)) and a.overlap == 0
     chunk = ledger.next_refold(12)
-    ledger.refolded(chunk, used=12, waiting=0)
+    ledger.refolded(chunk, kept=range(12))
     assert a.overlap == 9  # frames 21-29 are in its snapshot (it counts them) though it skipped them
     new = _frames(ledger, [3.0, 3.1], first_index=40, arrival_ns=100)
     _fold_live(ledger, 4.0)  # into the old live estimate, and queued for the new one
     assert ledger.published() == [100, 101] and [f.index for f in a.redo][-2:] == [40, 41]
     chunk = ledger.next_refold(12)
-    ledger.refolded(chunk, used=len(chunk), waiting=0)
+    ledger.refolded(chunk, kept=range(len(chunk)))
     assert not a.redo
     ledger.finish_adoption(0)
     assert ledger.batch == BatchRef(30, 1.105) and ledger.live_overlap == 9
@@ -161,10 +165,10 @@ def test_a_newer_answer_replaces_one_being_adopted():
     ledger.not_folded(ledger.take_ready(16), 0)
     assert all(f.state == HELD for f in fs)
     first = ledger.begin_adoption(BatchRef(2, 2.0), payload="first")
-    ledger.refolded(ledger.next_refold(1), used=1, waiting=0)  # frame 2 refolded into the first answer
+    ledger.refolded(ledger.next_refold(1), kept=[0])  # frame 2 refolded into the first answer
     second = ledger.begin_adoption(BatchRef(3, 2.0), payload="second")
     assert ledger.adoption is second and [f.index for f in second.redo] == [3]  # from the frames, not the first
-    ledger.refolded(ledger.next_refold(12), used=0, waiting=1)  # the second cannot fold frame 3 live
+    ledger.refolded(ledger.next_refold(12), kept=[])  # the second cannot fold frame 3 live
     a = ledger.finish_adoption(0)
     assert a.payload == "second" and ledger.batch == BatchRef(3, 2.0) and first.payload == "first"
     assert sorted(ledger.published()) == [0, 1, 2] and fs[3].state == HELD  # 3 waits for the next batch
@@ -204,7 +208,7 @@ def test_replayed_messages_enter_with_the_first_batch_and_no_latency():
     assert ledger.n_waiting == 0 and all(f.state == HELD for f in fs) and ledger.status(0)["held_for_batch"] == 0
     a = ledger.begin_adoption(BatchRef(3, 1.05))
     assert list(a.redo) == [fs[1]]  # the one the first batch skipped is refolded into it
-    ledger.refolded(ledger.next_refold(12), used=1, waiting=0)
+    ledger.refolded(ledger.next_refold(12), kept=[0])
     ledger.finish_adoption(0)
     assert ledger.published() == [] and fs[1].state == LIVE
 
