@@ -73,6 +73,9 @@ def joints_after(step: float) -> int:
 
 
 REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (16 take ~5 ms)
+# Further passes (``IncrementalLine.relinearization_due``): the frames they fold again, since the anchor, at most
+# this many times the frames there are.
+_REFOLDS_PER_FRAME = 4
 
 
 def _polyfit(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
@@ -215,6 +218,7 @@ class IncrementalLine:
         self._coefs0 = self.coefs.copy()  # the batch solution's curve coefficients
         self.relinearized_frames = 0  # frames the pass this one is (``relinearized``) was made to fold again
         self._shift = 0  # index of the anchor's first curve coefficient in self.coefs (a curve continued before its start)
+        self.refolded = 0  # frames the further passes since the anchor folded again (``relinearization_due``)
 
     @property
     def n_cal(self) -> int:
@@ -400,6 +404,7 @@ class IncrementalLine:
         new = IncrementalLine(dataclasses.replace(self.anchor, state=state))
         new.prior_offset, new._X0, new._coefs0 = d, self._X0, self._coefs0
         new.relinearized_frames = self.frames
+        new.refolded = self.refolded + self.frames
         offset = np.zeros(len(new.info))
         offset[:9], offset[c:] = d, w - self._coefs0
         new.eta = -new.info @ offset
@@ -407,15 +412,24 @@ class IncrementalLine:
 
     def relinearization_due(self, threshold_sigma: float) -> bool:
         """Whether another pass (``relinearized``) is due: the last estimate moved more than ``threshold_sigma``
-        from this linearization point, and half as many frames again have come since this pass was made
-        (each pass folds all of them again: at most ~3 folds a frame while it lasts, however long).
+        from this linearization point (in its own sigmas), a frame came since this pass was made, and the passes
+        since the anchor have folded at most ``_REFOLDS_PER_FRAME`` times as many frames again as there are
+        (their cost, however long it lasts).
 
-        Gauss-Newton from an anchor far from what the new frames say needs a few passes: on the example's first
-        pass along the line (anchor 16 ms off in dt, batch sigma of the same data 18 us) one pass per 0.5 s left
-        the estimate 63 sigma off, one per frame converged within 9 frames.
+        Gauss-Newton from an anchor far from what the new frames say needs a few passes. Taken whenever the step
+        is past the threshold they converge within a few frames, and then each new frame stays near the
+        linearization point, so most need none (~1.8 folds a frame over the example's cuts, 1.6 before). A pass
+        only once half as many frames again had come since the last (before) left the estimate 20-40 of the
+        batch's sigmas off between passes on the example's test motion (an anchor of 14 frames, 16 ms off in dt),
+        and 210 in a live run. Tried and dropped (benchmarks/live_fold_accuracy.py, docs/benchmarks.md): passes
+        judged by the frames' real cost, Levenberg-Marquardt style (each pass continues the reference past its
+        ends from its own points, its added coefficients at rest, so the cost is not one function across passes:
+        most good passes were refused), and by Deuflhard's natural monotonicity test (the Gauss-Newton step
+        from the pass shorter than from here: the early passes were refused, the cut-14 anchor stayed ~90 sigma
+        off).
         """
-        return (self.frames > 0 and self.divergence_sigma > threshold_sigma
-                and self.frames >= 1.5 * self.relinearized_frames)
+        return (self.frames > self.relinearized_frames and self.divergence_sigma > threshold_sigma
+                and self.refolded + self.frames <= _REFOLDS_PER_FRAME * self.frames)
 
     def names(self) -> list[str]:
         """One name per unknown of the live system (``"X[2]"``, ``"dz"``, ``"coefs[17]"``), for its errors."""
