@@ -74,8 +74,12 @@ def joints_after(step: float) -> int:
 
 REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (16 take ~5 ms)
 # Further passes (``IncrementalLine.relinearization_due``): the frames they fold again, since the anchor, at most
-# this many times the frames there are.
+# this many times the frames there are; due from this fraction of the divergence threshold on. The linearization
+# error grows with the step squared: steps of 2.7-2.8 of the estimate's own sigmas left it 3.0-3.5 of the batch's
+# off after 80-100 frames on one anchor (the example, every 5th frame after 18 anchors: 13 such checks over 3
+# sigma with passes from 3, 6 from 2, at 11 % more folds).
 _REFOLDS_PER_FRAME = 4
+_PASS_AT = 2.0 / 3.0
 
 
 def _polyfit(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
@@ -411,14 +415,14 @@ class IncrementalLine:
         return new
 
     def relinearization_due(self, threshold_sigma: float) -> bool:
-        """Whether another pass (``relinearized``) is due: the last estimate moved more than ``threshold_sigma``
-        from this linearization point (in its own sigmas), a frame came since this pass was made, and the passes
-        since the anchor have folded at most ``_REFOLDS_PER_FRAME`` times as many frames again as there are
-        (their cost, however long it lasts).
+        """Whether another pass (``relinearized``) is due: the last estimate moved more than ``_PASS_AT`` of
+        ``threshold_sigma`` from this linearization point (in its own sigmas), a frame came since this pass was
+        made, and the passes since the anchor have folded at most ``_REFOLDS_PER_FRAME`` times as many frames
+        again as there are (their cost, however long it lasts).
 
         Gauss-Newton from an anchor far from what the new frames say needs a few passes. Taken whenever the step
         is past the threshold they converge within a few frames, and then each new frame stays near the
-        linearization point, so most need none (~1.8 folds a frame over the example's cuts, 1.6 before). A pass
+        linearization point, so most need none (~2 folds a frame over the example's cuts, 1.6 before). A pass
         only once half as many frames again had come since the last (before) left the estimate 20-40 of the
         batch's sigmas off between passes on the example's test motion (an anchor of 14 frames, 16 ms off in dt),
         and 210 in a live run. Tried and dropped (benchmarks/live_fold_accuracy.py, docs/benchmarks.md): passes
@@ -428,7 +432,7 @@ class IncrementalLine:
         from the pass shorter than from here: the early passes were refused, the cut-14 anchor stayed ~90 sigma
         off).
         """
-        return (self.frames > self.relinearized_frames and self.divergence_sigma > threshold_sigma
+        return (self.frames > self.relinearized_frames and self.divergence_sigma > _PASS_AT * threshold_sigma
                 and self.refolded + self.frames <= _REFOLDS_PER_FRAME * self.frames)
 
     def names(self) -> list[str]:
