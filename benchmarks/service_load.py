@@ -669,6 +669,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "service_updates": status.get("updates"),
         "service_publish_s": status.get("publish_s"), "service_batch_solve_s": status.get("batch_solve_s"),
         "service_batch_adopt_s": status.get("batch_adopt_s"),
+        "service_worker": status.get("worker"),  # the worker's seconds by phase, its long passes
         "latency_s": percentiles(lat), "lines_never_in_an_estimate": never,
         # Each detection: [put - publisher start, latency] in s (NaN: never in an estimate), to see when it was slow.
         "latency_by_put": [[round(float(t - pub["t_start"]), 4), round(float(x), 5)]
@@ -795,6 +796,14 @@ def report(result: dict) -> str:
                      f"{_mb(mc['max_mb'])} | {slope} | "
                      f"{'yes' if r['drained'] else 'NO: ' + r['drain_state']} ({r['drain_s']:.0f} s) | "
                      f"{'killed' if r['exit_code'] is None else r['exit_code']} |")
+    for r in result["runs"]:
+        w = r.get("service_worker")
+        if w:  # what a frame that arrives during a long pass waits for
+            busy = ", ".join(f"{k} {v:.2f}" for k, v in w["busy_s"].items())
+            speed = f"{r['speed']:g}x" if isinstance(r["speed"], (int, float)) else "memory run"
+            lines.append(f"{speed} worker: {w['passes']} passes, busy s: {busy}; passes over 5 / 10 / 20 ms: "
+                         f"{' / '.join(str(n) for n in w['passes_over_ms'].values())} "
+                         f"(over 5 ms, by the phase that took most: {w['passes_over_5_ms_by_phase']})")
     if result.get("memory_run"):
         mr = result["memory_run"]
         lines.append("")

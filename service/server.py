@@ -188,6 +188,7 @@ class EyesyncService:
         self._replayed = 0
         self._logs_set_aside = 0  # old logs unreadable at start (renamed *.corrupt)
         self._frame_update_s = _Recent(20_000)
+        self._worker_time = WorkerTime()  # where the worker's passes spend their time (status "worker")
         self._publish_s = _Recent(20_000)
         self._arrival_to_estimate_s = _Recent(20_000)
         self._batch_s = _Recent(1000)
@@ -515,23 +516,30 @@ class EyesyncService:
 
     def _loop(self) -> None:
         last_publish = last_poll = last_adopt = last_forward = last_trim = 0.0
+        clock, work = time.perf_counter, self._worker_time
         while True:
             stopping = self._stop.is_set()
             try:
-                self._take_messages()
+                t0 = clock()
+                idle = self._take_messages()
+                t1 = clock()
                 self._fold_ready_frames()
+                t2 = clock()
                 now = time.monotonic()
                 # The children get what was accepted every 10 ms: each hand-over wakes a sender thread,
                 # which takes the GIL from the worker.
                 if now - last_forward >= _FORWARD_PERIOD:
                     self._forward()
                     last_forward = now
+                t3 = clock()
                 if self._dirty and now - last_publish >= self.cfg.min_period:
                     self._publish()
                     last_publish = now
+                t4 = clock()
                 if not self._behind or now - last_adopt >= 0.02:  # spare time, or every 20 ms under load
                     self._continue_adoption(_ADOPT_BUDGET_S)
                     last_adopt = now
+                t5 = clock()
                 # Each poll is a syscall that gives up the GIL (measured: ~1 ms to get it back at 5 kHz of
                 # callbacks); a batch answer comes every second or so, so 20 times a second is enough.
                 if now - last_trim >= _TRIM_PERIOD:
@@ -542,8 +550,10 @@ class EyesyncService:
                     if got is not None:
                         self._take_batch(got)
                     self._supervise()
+                t6 = clock()
                 self._relinearize_live_if_diverged()
                 self._request_batch_if_due(now)
+                work.add(idle, t1 - t0 - idle, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, clock() - t6)
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bug; it is reported
                 self._internal_error(err)
             if stopping and self._queue.empty() and self._take_joint_states(time.monotonic() + 1.0)[0] == 0:
@@ -578,11 +588,12 @@ class EyesyncService:
         self._batch_new_data, self._last_request = False, now
         self._held_at_request = self._ledger.counts["waiting_for_batch"]
 
-    def _take_messages(self, budget_s: float = 0.002) -> None:
+    def _take_messages(self, budget_s: float = 0.002) -> float:
         """Ingest what has arrived, for up to ``budget_s``: camera messages first, then the joint states.
 
         In that order, a line frame finds the joint states that arrived with it. When nothing has arrived
-        the worker sleeps on the camera queue for up to 1 ms (joint states do not wake it).
+        the worker sleeps on the camera queue for up to 1 ms (joint states do not wake it). Returns the
+        seconds it slept there (with the wake-up: the GIL taken back).
         """
         deadline = time.monotonic() + budget_s
         n = 0
@@ -599,10 +610,15 @@ class EyesyncService:
         # Behind: messages were left waiting (the next passes fold frames together, adopt batch answers later).
         self._behind = stopped or time.monotonic() >= deadline
         if n == 0:
+            t0 = time.perf_counter()
             try:
-                self._ingest(*self._next_queued(0.001))
+                item = self._next_queued(0.001)
             except queue.Empty:
-                pass
+                return time.perf_counter() - t0
+            slept = time.perf_counter() - t0
+            self._ingest(*item)
+            return slept
+        return 0.0
 
     def _take_joint_states(self, deadline: float, until_stamp: float = np.inf) -> tuple[int, bool]:
         """Ingest the joint states waiting in Zenoh's channel; how many, and whether it stopped before the end.
@@ -911,6 +927,7 @@ class EyesyncService:
                 "frames": dict(self._ledger.status(time.time_ns()), early_batch_for_held=self._held_early_requests),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
                 "frame_update_s": _percentiles(self._frame_update_s.values()),
+                "worker": self._worker_time.as_dict(),
                 "publish_s": _percentiles(self._publish_s.values()),
                 "batch_solve_s": _percentiles(self._batch_s.values()),
                 # the worker's time to take a batch answer: the frames since its snapshot folded again
@@ -957,6 +974,38 @@ class EyesyncService:
 
     def _on_status_query(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+class WorkerTime:
+    """Where the worker's passes go: seconds per phase, and the passes longer than 5, 10, 20 ms with the
+    phase that took most of each (a frame that arrives during a long pass waits for it: the latency tail)."""
+
+    # The order of ``_loop``; "idle": asleep on the camera queue, nothing having come (with the wake-up)
+    PHASES = ("idle", "take", "fold", "forward", "publish", "adopt", "batch", "other")
+    LONG_MS = (5, 10, 20)
+
+    def __init__(self):
+        self.passes = 0
+        self.busy = [0.0] * len(self.PHASES)
+        self.long = [0] * len(self.LONG_MS)
+        self.long_by_phase = [0] * len(self.PHASES)  # passes over LONG_MS[0], by the phase that took most
+
+    def add(self, *seconds: float) -> None:
+        """One pass: the seconds of each phase, in ``PHASES`` order (a pass's length leaves out its idle)."""
+        self.passes += 1
+        total = 0.0
+        for i, s in enumerate(seconds):
+            self.busy[i] += s
+            total += s if i else 0.0
+        if total * 1e3 >= self.LONG_MS[0]:
+            for i, ms in enumerate(self.LONG_MS):
+                self.long[i] += total * 1e3 >= ms
+            self.long_by_phase[max(range(1, len(seconds)), key=seconds.__getitem__)] += 1
+
+    def as_dict(self) -> dict:
+        return {"passes": self.passes, "busy_s": {p: round(b, 4) for p, b in zip(self.PHASES, self.busy)},
+                "passes_over_ms": {str(ms): n for ms, n in zip(self.LONG_MS, self.long)},
+                f"passes_over_{self.LONG_MS[0]}_ms_by_phase": {p: n for p, n in zip(self.PHASES, self.long_by_phase) if n}}
 
 
 class _Recent:

@@ -1,0 +1,32 @@
+"""The worker's time by phase (status "worker"): what the service's latency tail is made of."""
+
+import time
+
+from eyesync.service.server import EyesyncService, ServiceConfig, WorkerTime
+from eyesync.service.zenoh_io import ZenohOptions, free_port
+
+
+def test_long_passes_are_counted_by_threshold_and_by_the_phase_that_took_most():
+    w = WorkerTime()
+    w.add(0.009, 0.001, 0.0005, 0, 0, 0, 0, 0)  # 1.5 ms (and 9 ms asleep, waiting for data): not long
+    w.add(0, 0.001, 0.006, 0, 0.001, 0, 0, 0)  # 8 ms, fold most
+    w.add(0, 0.002, 0.001, 0, 0.019, 0, 0, 0)  # 22 ms, publish most
+    d = w.as_dict()
+    assert d["passes"] == 3
+    assert d["passes_over_ms"] == {"5": 2, "10": 1, "20": 1}
+    assert d["passes_over_5_ms_by_phase"] == {"fold": 1, "publish": 1}
+    assert abs(d["busy_s"]["fold"] - 0.0075) < 1e-12 and abs(d["busy_s"]["publish"] - 0.020) < 1e-12
+
+
+def test_a_running_service_reports_its_worker_passes(tmp_path):
+    cfg = ServiceConfig(robot="wt", zenoh=ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]), log_dir=tmp_path)
+    with EyesyncService(cfg) as service:
+        t0 = time.monotonic()
+        time.sleep(0.5)
+        first = service.status()["worker"]
+        time.sleep(0.3)
+        w = service.status()["worker"]
+        wall = time.monotonic() - t0
+    assert w["passes"] > first["passes"] > 0  # the loop runs (it sleeps on its queue 1 ms at a time)
+    assert 0 < sum(w["busy_s"].values()) <= wall
+    assert set(w["busy_s"]) == set(WorkerTime.PHASES)
