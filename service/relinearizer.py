@@ -208,13 +208,42 @@ def _refold(anchor, estimator: Estimator, recent: collections.deque, n: int,
         recent.popleft()  # in the solve (the frames come in stamp order, bar a few)
     seen = set(done.folded) if done is not None else set()
     frames = [f for f in recent if not used(f) and f[0] not in seen]
+    joints = (estimator.joints.stamps, estimator.joints.positions)
     try:
-        live, folded = refold_at(anchor, frames, (estimator.joints.stamps, estimator.joints.positions),
-                                 done.live if done is not None else None, deadline=deadline)
+        live, folded = refold_at(anchor, frames, joints, done.live if done is not None else None, deadline=deadline)
+        ids = set(seen) | set(folded)
+        live, ids = _further_passes(live, [f for f in recent if f[0] in ids], joints, deadline=deadline)
     except EyesyncError as err:  # the service folds them itself
         log.warning("refold at the new anchor failed: %s", err)
         return None
-    return Refolded(live, (done.folded if done is not None else []) + folded)
+    return Refolded(live, ids)
+
+
+# ServiceConfig.diverge_sigma's default: the child takes the further passes the service would take first
+DIVERGE_SIGMA = 3.0
+
+
+def _further_passes(live, frames: list[tuple[int, LineDetection]], joints, *, deadline: float):
+    """The further Gauss-Newton passes due (``IncrementalLine.relinearization_due``) over ``frames``, those folded
+    into ``live``, until none is due or ``deadline``: a new anchor far from the frames since its snapshot (the
+    first pass along the line) reaches the service converged, instead of the worker folding all of them again a
+    few times (at 5x real time 200-400 frames). Returns the updater and the indices of the frames in it (a pass
+    leaves out those whose joint states have not come at its dt; one cut short by the deadline is not taken)."""
+    ids = [f[0] for f in frames]
+    while live.frames and time.perf_counter() < deadline:
+        live.estimate({})
+        if not live.relinearization_due(DIVERGE_SIGMA):
+            break
+        try:  # the frames folded already, as the service refolds them (ready at the last point's dt)
+            again, kept = refold_at(live.anchor, frames, joints, live.relinearized(), deadline=deadline)
+        except EyesyncError as err:  # as in the service: the pass is not taken
+            log.info("further pass at the new anchor failed: %s", err)
+            break
+        if time.perf_counter() >= deadline:
+            break
+        live, ids = again, kept
+        frames = [f for f in frames if f[0] in set(kept)]
+    return live, ids
 
 
 class Relinearizer:

@@ -8,6 +8,7 @@ sigmas from the batch of the same data 6 and 12 frames on; with a pass whenever 
 
 from __future__ import annotations
 
+import collections
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, refold_at
 from eyesync.service.log import read_log
 from eyesync.service.messages import parse
+from eyesync.service.relinearizer import _refold
 from eyesync.service.server import ServiceConfig
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "three_phases.mcap"
@@ -86,7 +88,7 @@ def _watched_live(messages, cut: int, n: int):
             folded.append(waiting.pop(0))
             live.estimate(anchor_est)
             if live.relinearization_due(ServiceConfig.diverge_sigma):
-                try:
+                try:  # all the frames folded so far, as the service refolds them
                     live, _ = refold_at(live.anchor, folded, joints, live.relinearized())
                 except EyesyncError:  # as the service: the pass is not taken
                     pass
@@ -101,3 +103,18 @@ def test_passes_follow_a_weak_early_anchor_to_the_batch_of_the_same_data(example
     d = _sigma_distances(live.estimate(anchor_est), same)
     assert max(d.values()) < 3.0, d
     assert live.refolded <= 5 * live.frames  # the passes' cost: a few folds a frame
+
+
+def test_the_solver_process_takes_the_passes_due_before_it_answers(example_messages):
+    # Its refold of the frames after the snapshot (at 5x real time 200-400): one linear fold on this anchor would
+    # leave the service's worker to fold them all again a few times.
+    line_at = [i for i, (t, _) in enumerate(example_messages) if t == "camera/line"]
+    est, anchor_est, _ = _solved(example_messages[:line_at[14]])
+    ready = parse(*example_messages[line_at[14 + 11]]).stamp + est.last_line_anchor.state.dt + 0.04
+    m = next(i for i in range(line_at[25], len(example_messages))
+             if example_messages[i][0] == "joint_states" and parse(*example_messages[i]).stamp >= ready) + 1
+    same_est, same, lines = _solved(example_messages[:m])
+    got = _refold(est.last_line_anchor, same_est, collections.deque(lines), line_at[14])
+    assert got.live.relinearized_frames > 0 and len(got.folded) == got.live.frames >= 12
+    d = _sigma_distances(got.live.estimate(anchor_est), same)
+    assert max(d.values()) < 3.0, d
