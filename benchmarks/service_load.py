@@ -54,6 +54,7 @@ minutes of the hour). Opt-in: it can take long.
     python benchmarks/service_load.py --speeds 1 --duration 120
     python benchmarks/service_load.py --log LOG.mcap --speeds 1 5
     python benchmarks/service_load.py --memory-minutes 10   # or --memory-hour
+    python benchmarks/service_load.py --speeds 5 --busy 1    # with another process keeping a core busy
     git archive 8ee4d1f | tar -x -C /tmp/old && \
     python benchmarks/service_load.py --service-repo /tmp/old --service-label "8ee4d1f"   # another version
 
@@ -611,6 +612,8 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         estimates.append((t, n))
 
     publisher = sampler = None
+    # --busy: processes that keep cores busy (a machine doing other work), from before the publisher to the end
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy)]
     drained = "not reached"
     out: dict = {"speed": speed if speed > 0 else "as fast as the service keeps up",
                  "service_cmd": ["python"] + service.cmd[1:]}  # not this machine's interpreter path
@@ -637,6 +640,9 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
             sampler.stop()
             sub.undeclare()
     finally:
+        for b in busy:
+            b.kill()
+            b.wait()
         try:
             if publisher is not None:
                 publisher.terminate()
@@ -845,6 +851,8 @@ def parse_args(argv):
                    help="eyesync serve --min-period (s); 0: an update whenever camera data arrived "
                         "(a 50 ms limit alone would break the 20 ms latency goal at 50 Hz)")
     p.add_argument("--service-arg", action="append", help="extra argument for eyesync serve (repeatable)")
+    p.add_argument("--busy", type=int, default=0,
+                   help="processes that each keep a core busy during every run (a machine doing other work)")
     p.add_argument("--service-repo", type=Path, default=REPO,
                    help="tree whose eyesync serve is measured (default: this one), e.g. a `git archive` of a commit")
     p.add_argument("--service-label", help="what --service-repo holds, for the JSON (e.g. 'git archive of abc123')")
@@ -922,7 +930,7 @@ def main(argv: list[str] | None = None) -> dict:
             "service_repo": "." if args.service_repo == REPO else str(args.service_repo),
             "service_git": git if args.service_repo == REPO else git_describe(args.service_repo),
             "service_label": args.service_label,
-            "min_period_s": args.min_period, "congestion": args.congestion, "goals": GOALS,
+            "min_period_s": args.min_period, "congestion": args.congestion, "busy_processes": args.busy, "goals": GOALS,
             "memory_run_sim_seconds": memory_s}
     result = {"meta": meta, "runs": runs, "memory_run": memory_run, "checks": checks(runs, memory_run)}
     out = args.json or Path(DEFAULT_MEMORY_JSON if memory_s else DEFAULT_JSON)
