@@ -18,8 +18,10 @@ answer comes depends on the machine). Here the two tiers are replayed without ti
 frames together, ``REFOLD_CHUNK`` a fold (the batch child's refold of the frames that came during its
 solve, and the service's when it is behind); ``second_pass`` folds the same frames again at the live estimate (``IncrementalLine.relinearized``);
 ``watched`` does so as the service with ``relinearize_live`` (the default) does: whenever
-``IncrementalLine.relinearization_due`` (past ``diverge_sigma`` from its linearization point, in its own
-sigmas), refolding ``REFOLD_CHUNK`` frames at a time. The default run (``plain`` and ``watched``) takes ~40 s.
+``IncrementalLine.relinearization_due`` (past 2/3 of ``diverge_sigma`` from its linearization point, in its own
+sigmas, a frame since the last pass, at most 4 folds again a frame), refolding ``REFOLD_CHUNK`` frames at a time;
+its rows count the frames the passes folded again (``refolded``). The default run (``plain`` and ``watched``)
+takes ~40 s.
 
     python benchmarks/live_fold_accuracy.py                       # cuts every 10 frames, N = 5 20 50 100
     python benchmarks/live_fold_accuracy.py --cuts 100 150 --frames 20
@@ -164,9 +166,19 @@ def one_cut(messages, line_index: list[int], joint_stamps: np.ndarray, cut: int,
             row[variant] = {"folded_frames": len(folded), "used": live.frames, "worst": worst,
                             "sigma": round(d[worst], 2), "all": {k: round(v, 2) for k, v in d.items()},
                             "added_coefs": live.added_coefs, "divergence_sigma": round(live.divergence_sigma, 2),
+                            "refolded": live.refolded,
                             "fold_s": round(time.perf_counter() - t0, 3)}
         rows.append(row)
     return rows
+
+
+def _last_of_cut(rows: list[dict], variant: str) -> list[dict]:
+    """Each cut's row with the most frames folded (its N folds include the smaller N's)."""
+    last: dict[int, dict] = {}
+    for r in rows:
+        if variant in r and (r["cut"] not in last or r["N"] > last[r["cut"]]["N"]):
+            last[r["cut"]] = r
+    return list(last.values())
 
 
 def table(rows: list[dict], variants: tuple[str, ...]) -> str:
@@ -212,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     checked = {v: [r[v]["sigma"] for r in rows if v in r] for v in variants}
     summary = {v: {"checked": len(s), "over_goal": int(sum(x > GOAL_SIGMA for x in s)),
                    "worst": max(s, default=None),
+                   # folds per frame: the first fold of each, and the further passes' (largest N of each cut)
+                   "folds_per_frame": round(1.0 + sum(r[v]["refolded"] for r in _last_of_cut(rows, v))
+                                            / max(sum(r[v]["used"] for r in _last_of_cut(rows, v)), 1), 2),
                    "over_goal_on_stable_anchor": int(sum(r[v]["sigma"] > GOAL_SIGMA and r["anchor_worst"] <= GOAL_SIGMA
                                                          for r in rows if v in r))}
                for v, s in checked.items()}
