@@ -11,6 +11,13 @@ anchored on (the first ``stats.live.batch_messages`` of the log) is compared wit
 anchor batch is itself more than 3 sigma from the batch of the same data, the batch answer jumped
 between nearby prefixes, which no linear fold follows ("unstable" below).
 
+The batch of the logged messages leaves out the line frames stamped within 0.1 s (2 dt prior sigmas) of its
+last joint state, which the live estimate has folded ~21 ms after their exposure: in the first frames of a
+test motion each frame shrinks dt's sigma several times, so those ~4 frames alone put the two many sigmas
+apart. Each row therefore also gives ``sigma_same_frames``: the live estimate against the batch of the same
+messages plus the joint states logged after them up to 0.1 s past their newest line frame (the same frames,
+none left out; no new camera data). The goal's figure stays the first.
+
     python benchmarks/live_vs_batch.py --runs 20
     python benchmarks/live_vs_batch.py --runs 3 --checked 8
 
@@ -47,6 +54,7 @@ from soak import sigma_distances  # noqa: E402
 from eyesync.factors.errors import EyesyncError  # noqa: E402
 from eyesync.service.estimator import Estimator  # noqa: E402
 from eyesync.service.log import read_log  # noqa: E402
+from eyesync.service.messages import parse  # noqa: E402
 from eyesync.service.server import EyesyncService, ServiceConfig  # noqa: E402
 from eyesync.service.zenoh_io import ZenohOptions, key  # noqa: E402
 
@@ -77,6 +85,16 @@ def batch(records) -> dict | None:
         return est.solve()
     except EyesyncError:
         return None
+
+
+def with_joints_for_frames(records, later, margin_s: float = 0.1 + 0.01):
+    """``records`` plus the joint states of ``later`` stamped up to ``margin_s`` past the newest line frame of
+    ``records``: the batch of the same frames (it skips frames within 0.1 s of its last joint state)."""
+    lines = [parse(r.topic, r.data).stamp for r in records if r.topic == "camera/line"]
+    if not lines:
+        return list(records)
+    until = max(lines) + margin_s
+    return list(records) + [r for r in later if r.topic == "joint_states" and parse(r.topic, r.data).stamp <= until]
 
 
 def wait_for(cond, timeout: float) -> bool:
@@ -116,17 +134,21 @@ def one_run(records, speed: float, n_checked: int, workdir: Path) -> dict:
     picks = [with_lines[int(i)] for i in idx]
     rows = []
     for t_ns, live in picks:
-        same = batch([r for r in logged if r.log_time_ns <= t_ns and r.topic != "estimate"])
+        upto = [r for r in logged if r.log_time_ns <= t_ns and r.topic != "estimate"]
+        same = batch(upto)
+        same_frames = batch(with_joints_for_frames(upto, [r for r in logged if r.log_time_ns > t_ns]))
         anchor = batch([r for r in logged[:live["stats"]["live"]["batch_messages"]] if r.topic != "estimate"])
         if same is None:
             rows.append({"lines": live["stats"]["line_detections"], "note": "no batch answer for these data yet"})
             continue
         d = sigma_distances(live, same)
         d_anchor = sigma_distances(anchor, same) if anchor is not None else {}
+        d_frames = sigma_distances(live, same_frames) if same_frames is not None else {}
         name = max(d, key=d.get)
         rows.append({"lines": live["stats"]["line_detections"],
                      "folded_since_batch": live["stats"]["live"]["frames_folded_since_batch"],
                      "worst": name, "sigma": round(d[name], 2), "all": {k: round(v, 2) for k, v in d.items()},
+                     "sigma_same_frames": round(max(d_frames.values(), default=0.0), 2),
                      "anchor_batch_sigma": round(max(d_anchor.values(), default=0.0), 2),
                      "batch_sigmas": {k: (same.get(k) or {}).get("sigma") for k in ("time_offset", "scale_error",
                                                                                    "rotation_error")}})
@@ -135,6 +157,7 @@ def one_run(records, speed: float, n_checked: int, workdir: Path) -> dict:
             "live_divergence": status["live_divergence"], "rows": rows,
             "worst_sigma": max((r["sigma"] for r in checked), default=None),
             "over_goal": sum(r["sigma"] > GOAL_SIGMA for r in checked),
+            "over_goal_same_frames": sum(r["sigma_same_frames"] > GOAL_SIGMA for r in checked),
             "unstable": sum(r["anchor_batch_sigma"] > GOAL_SIGMA for r in checked)}
 
 
@@ -167,7 +190,8 @@ def main(argv=None) -> dict:
         print(f"run {k + 1}: worst {r['worst_sigma']} sigma, {r['over_goal']} of {len(r['rows'])} checked over "
               f"{GOAL_SIGMA:g}, {r['unstable']} where the anchor's batch was itself over {GOAL_SIGMA:g}; "
               f"max live divergence seen by the service {r['live_divergence']['max_sigma']:.1f}; rows "
-              + " ".join(f"{x.get('lines')}:{x.get('worst')}={x.get('sigma')}(anchor {x.get('anchor_batch_sigma')})"
+              + " ".join(f"{x.get('lines')}:{x.get('worst')}={x.get('sigma')}(anchor {x.get('anchor_batch_sigma')}, "
+                         f"same frames {x.get('sigma_same_frames')})"
                          for x in r["rows"]), flush=True)
     worst = [r["worst_sigma"] for r in runs if r["worst_sigma"] is not None]
     result = {"meta": {"command": command_line("live_vs_batch.py", argv),
@@ -181,6 +205,9 @@ def main(argv=None) -> dict:
                           "runs_within_goal": sum(r["over_goal"] == 0 for r in runs),
                           "checked": sum(len(r["rows"]) for r in runs),
                           "over_goal": sum(r["over_goal"] for r in runs),
+                          "over_goal_same_frames": sum(r["over_goal_same_frames"] for r in runs),
+                          "worst_sigma_same_frames": max((x["sigma_same_frames"] for r in runs for x in r["rows"]
+                                                          if "sigma" in x), default=None),
                           "unstable_anchor": sum(r["unstable"] for r in runs)}}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, result)
