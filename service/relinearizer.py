@@ -228,7 +228,7 @@ def _further_passes(live, frames: list[tuple[int, LineDetection]], joints, *, de
     into ``live``, until none is due or ``deadline``: a new anchor far from the frames since its snapshot (the
     first pass along the line) reaches the service converged, instead of the worker folding all of them again a
     few times (at 5x real time 200-400 frames). Returns the updater and the indices of the frames in it (a pass
-    leaves out those whose joint states have not come at its dt; one cut short by the deadline is not taken)."""
+    leaves out a frame it cannot fold; one cut short by the deadline, or failing, is not taken)."""
     ids = [f[0] for f in frames]
     while live.frames and time.perf_counter() < deadline:
         live.estimate({})
