@@ -28,7 +28,7 @@ from eyesync.service.messages import (JointState, LineDetection, MessageError, R
 from eyesync.service.dense_solver import consider_covariance, levenberg_marquardt_dense
 from eyesync.service.incremental import LineAnchor
 from eyesync.service.line_summary import LineSummary, summarize_images
-from eyesync.service.line_problem import LineConfig, build_line_data
+from eyesync.service.line_problem import MIN_LINE_DETECTIONS, LineConfig, build_line_data, detections_inside_joints
 from eyesync.service.line_system import LineState, LineSystem
 from eyesync.service.kinematic_model import copy_values, fit_board
 from eyesync.service.messages import FlangePose, TargetPose
@@ -378,7 +378,14 @@ class Estimator:
         if self.poses.targets or self.poses.flange:  # the joint path sees corners only (service/pose_inputs.py)
             stats_extra["pose_inputs_unused"] = (f"{len(self.poses.flange)} flange and {len(self.poses.targets)} "
                                                  f"board poses: with joint states, send corners (camera/target)")
-        if self.lines:
+        # Fewer than MIN_LINE_DETECTIONS frames placeable on the joint states: the line solve waits for more
+        # (it had failed, and the quarantine blamed the service's first line frame for it, for good).
+        inside = len(detections_inside_joints(self.lines, self.joints.stamps, self.config.line)) if self.lines else 0
+        if self.lines and inside < MIN_LINE_DETECTIONS:
+            stats_extra["line_detections_waiting"] = (
+                f"{len(self.lines)} line detections, {inside} inside the joint states: the line solve needs "
+                f"{MIN_LINE_DETECTIONS}")
+        if inside >= MIN_LINE_DETECTIONS:
             problem, values, cov, info, more = self._solve_with_lines(spec, problem, moving, values, views,
                                                                       board.marginals)
             stats_extra.update(more)

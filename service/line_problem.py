@@ -121,6 +121,20 @@ def _linear_prior(key: int, A: np.ndarray, sigma: float) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(A.shape[0], sigma), gtsam.KeyVector([key]), error)
 
 
+MIN_LINE_DETECTIONS = 3  # inside the joint states: fewer, and the line solve waits (the board alone is solved)
+
+
+def detections_inside_joints(detections: list[LineDetection], joint_stamps: np.ndarray,
+                             config: LineConfig) -> list[LineDetection]:
+    """The detections (sorted by stamp) whose exposure can be placed on the joint states (s, sorted) whatever
+    dt within two of its prior sigmas: the line solve's frames."""
+    if len(joint_stamps) == 0:
+        return []
+    W = 2.0 * config.dt_prior_sigma
+    return [d for d in sorted(detections, key=lambda d: d.stamp)
+            if d.stamp - W >= joint_stamps[0] and d.stamp + W <= joint_stamps[-1]]
+
+
 def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list[LineDetection],
                     joints: tuple[np.ndarray, np.ndarray], theta: np.ndarray, X: np.ndarray, c: np.ndarray | None,
                     plane_normal: np.ndarray, plane_offset: float, config: LineConfig, robust: str, robust_k: float,
@@ -129,13 +143,11 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
 
     With ``refine_intrinsics`` the rays follow the intrinsics variable to first order from ``theta``.
     """
-    stamps_j = joints[0]
-    W = 2.0 * config.dt_prior_sigma
-    dets = [d for d in sorted(detections, key=lambda d: d.stamp)
-            if d.stamp - W >= stamps_j[0] and d.stamp + W <= stamps_j[-1]]
+    dets = detections_inside_joints(detections, joints[0], config)
     skipped = len(detections) - len(dets)
-    if len(dets) < 3:
-        raise EyesyncError(f"only {len(dets)} line detections lie inside the joint states (+-{W * 1e3:.0f} ms)")
+    if len(dets) < MIN_LINE_DETECTIONS:
+        raise EyesyncError(f"only {len(dets)} line detections lie inside the joint states "
+                           f"(+-{2e3 * config.dt_prior_sigma:.0f} ms)")
     plane = PlaneFrame.from_plane(plane_normal, plane_offset)
     # First reconstruction (dt0, dz = da = 0) to place the reference curve and the pixel weights.
     pts = _line_points(dets, spec.robot, params, c, joints, X, dt0, theta, spec.camera.skew, plane,
@@ -168,7 +180,7 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     return LineData(block, priors, initial,
                     {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
                     np.bincount(pts.image, np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset,
-                                minlength=len(dets)).astype(int), float(stamps_j[-1] - W))
+                                minlength=len(dets)).astype(int), float(joints[0][-1] - 2.0 * config.dt_prior_sigma))
 
 
 GROSS_GATE = 3.0  # x the gross-outlier distance (LineConfig.outlier_px or 8 sigma): the second stage's gate

@@ -282,18 +282,37 @@ def test_live_service_with_the_once_breaking_frame_restarts_with_an_estimate(tmp
 
 
 def test_a_frame_still_waiting_for_its_joint_states_is_not_quarantined(line_log):
-    # The first line frame arrives before the joint states around it: that solve fails through no fault of
-    # the frame (seen live: a board view was quarantined for it, and every later solve spent its trials).
+    # The first line frame arrives before the joint states around it. That solve had failed ("only 1 line
+    # detections lie inside the joint states"), and the quarantine then blamed the frame for it, for good
+    # (the live service lost its first line frame every run); before that a board view had been blamed.
+    # Now the line solve waits for MIN_LINE_DETECTIONS frames inside the joint states: the board is solved.
     first = next(i for i, (t, _, _) in enumerate(line_log) if t == "camera/line")
     est = _estimator(line_log[:first + 1])
-    with pytest.raises(Exception, match="line detections"):
-        est.solve()
+    got = est.solve()
+    assert got["stats"]["solve_status"] == "ok" and "1 inside" not in got["stats"]["line_detections_waiting"]
+    assert "0 inside the joint states" in got["stats"]["line_detections_waiting"]
+    assert got["time_offset"]["value"] is None  # the board alone does not give dt
     assert not est.quarantined and len(est.targets) == 8 and len(est.lines) == 1
     est = _estimator(line_log)
     assert est.solve()["stats"]["solve_status"] == "ok"
 
 
-def test_live_service_keeps_the_last_good_estimate_and_says_why_a_solve_failed(tmp_path, line_log):
+def test_a_frame_quarantined_once_for_lack_of_joint_states_is_not(line_log):
+    """Two line frames inside the joint states (one fewer than the line solve needs) and one past them: the
+    solve is of the board, and once more frames and joint states come every frame is used."""
+    lines = [i for i, (t, _, _) in enumerate(line_log) if t == "camera/line"]
+    cut = next(i for i in range(lines[1] + 1, len(line_log)) if line_log[i][0] == "camera/line") + 1
+    est = _estimator(line_log[:cut])
+    got = est.solve()
+    assert got["stats"]["solve_status"] == "ok" and "line_detections_waiting" in got["stats"]
+    assert not est.quarantined
+    est = _estimator(line_log)
+    final = est.solve()
+    assert final["stats"]["quarantined"] == {} and "line_detections_waiting" not in final["stats"]
+    assert final["stats"]["line_detections"] == len(lines)
+
+
+def test_live_service_keeps_the_board_estimate_while_a_line_frame_waits(tmp_path, line_log):
     first = next(i for i, (t, _, _) in enumerate(line_log) if t == "camera/line")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = ServiceConfig(robot="q2", zenoh=ZenohOptions(listen=[endpoint]), log_dir=tmp_path, min_period=0.2)
@@ -305,9 +324,8 @@ def test_live_service_keeps_the_last_good_estimate_and_says_why_a_solve_failed(t
                         and service.status()["batch_solve_error"] is None, timeout=60)
         good = service.latest
         publish(s, "q2", line_log[first:first + 1])  # a line frame whose joint states never come
-        assert wait_for(lambda: service.status()["batch_solve_error"] is not None, timeout=60)
-        status = service.status()
-        assert "line detections" in status["batch_solve_error"]
+        assert wait_for(lambda: "line_detections_waiting" in (service.latest or {}).get("stats", {}), timeout=60)
+        assert service.status()["batch_solve_error"] is None
         # still the board solution (a later board solve with a few more joint states may have replaced it)
         np.testing.assert_allclose(service.latest["T_flange_camera"], good["T_flange_camera"], atol=1e-5)
 
