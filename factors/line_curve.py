@@ -225,26 +225,52 @@ STRAY_POINTS = 100  # a piece of the cloud with fewer points than this and under
 STRAY_FRACTION = 0.01
 
 
-def _without_strays(centers: np.ndarray, counts: np.ndarray, link: float) -> np.ndarray:
-    """The cells (C, 2) m less the pieces of the cloud too small to be line seen: groups of cells within
-    ``link`` m of each other holding fewer than ``STRAY_POINTS`` points and under ``STRAY_FRACTION`` of them
-    (``counts`` per cell). Two pixels at the image's corner, ~4 cm off the line, had become a detour of the
-    reference (0.61 -> 1.17 m) and moved X 11 sigma. The largest piece is always kept."""
+def _kept_cells(centers: np.ndarray, counts: np.ndarray, link: float) -> np.ndarray:
+    """(C,) bool over the cells (C, 2) m: False for the pieces of the cloud too small to be line seen, groups of
+    cells within ``link`` m of each other holding fewer than ``STRAY_POINTS`` points and under
+    ``STRAY_FRACTION`` of them (``counts`` per cell). Two pixels at the image's corner, ~4 cm off the line, had
+    become a detour of the reference (0.61 -> 1.17 m) and moved X 11 sigma. The largest piece is always kept."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     if len(centers) < 2:
-        return centers
+        return np.ones(len(centers), dtype=bool)
     pairs = cKDTree(centers).query_pairs(r=link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(centers),) * 2)
     n, label = connected_components(graph, directed=False)
     if n == 1:
-        return centers
+        return np.ones(len(centers), dtype=bool)
     size = np.bincount(label, weights=counts, minlength=n)
     keep = (size >= STRAY_POINTS) | (size >= STRAY_FRACTION * counts.sum())
     keep[np.argmax(size)] = True
-    return centers[keep[label]]
+    return keep[label]
+
+
+def _cells(p2: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points (P, 2) m averaged on a grid of ``cell`` m: each point's cell (P,), the cells' centres (C, 2)
+    and their point counts (C,)."""
+    keys = np.floor(p2 / cell).astype(np.int64)
+    keys -= keys.min(axis=0)
+    # One int64 per cell: np.unique on rows (axis=0) sorts structured data, 25x slower.
+    flat = keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    centers = np.zeros((counts.size, 2))
+    np.add.at(centers, inv, p2)
+    return inv, centers / counts[:, None], counts
+
+
+def stray_points(p2: np.ndarray, cell: float | None = None) -> np.ndarray:
+    """(P,) bool: the points (P, 2) m in pieces of the cloud too small to be line seen (``_kept_cells``), which
+    the reference leaves out (``order_points_along_curve``). A line solve must leave them out too: the first
+    frame or two of the following, 40 cm from the test motion, left off the reference but kept as residuals,
+    pulled the example's batch of 131-132 line frames to da -0.74 rad, dz -0.23 (truth 0.01, 0.04)."""
+    if len(p2) < 3:
+        return np.zeros(len(p2), dtype=bool)
+    cell = REFERENCE_CELL_M if cell is None else cell
+    inv, centers, counts = _cells(p2, cell)
+    return ~_kept_cells(centers, counts, 2 * cell)[inv]
 
 
 REFERENCE_CELL_M = 0.015  # the grid the line's cloud is averaged on to chain it (``order_points_along_curve``)
@@ -260,16 +286,9 @@ def order_points_along_curve(p2: np.ndarray, cell: float = REFERENCE_CELL_M, min
     """
     if len(p2) < 3:
         raise EyesyncError("too few line points to build a reference curve")
-    keys = np.floor(p2 / cell).astype(np.int64)
-    keys -= keys.min(axis=0)
-    # One int64 per cell: np.unique on rows (axis=0) sorts structured data, 25x slower.
-    flat = keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1]
-    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    centers = np.zeros((counts.size, 2))
-    np.add.at(centers, inv, p2)
-    centers /= counts[:, None]
-    centers = _without_strays(centers[counts >= min_count], counts[counts >= min_count], 2 * cell)
+    _, centers, counts = _cells(p2, cell)
+    centers, counts = centers[counts >= min_count], counts[counts >= min_count]
+    centers = centers[_kept_cells(centers, counts, 2 * cell)]
     mean = centers.mean(axis=0)
     axis = np.linalg.svd(centers - mean, full_matrices=False)[2][0]
     start = int(np.argmin((centers - mean) @ axis))

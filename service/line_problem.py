@@ -10,7 +10,7 @@ be within millimetres of the line, ``w`` takes up the rest.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -19,7 +19,7 @@ from eyesync.factors.camera import undistort, undistort_jacobian
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
 from eyesync.factors.kinematics import Robot
-from eyesync.factors.line_curve import (REFERENCE_CELL_M, PlaneFrame, ReferenceCurve, image_outliers,
+from eyesync.factors.line_curve import (REFERENCE_CELL_M, PlaneFrame, ReferenceCurve, image_outliers, stray_points,
                                         order_points_along_curve)
 from eyesync.factors.line_factor import LineImages, reconstruct
 from eyesync.service.graph import COEF_KEY, DA_KEY, DT_KEY, DZ_KEY, INTRINSICS_KEY, OFFSETS_KEY, X_KEY, ProblemSpec
@@ -94,7 +94,7 @@ class LineData:
     prior_sigmas: dict  # key -> (dim,) prior sigma, for the observability check
     used: int
     skipped: int
-    outliers: int  # points dropped as gross outliers of their image
+    outliers: int  # points dropped as gross outliers of their image, or in a piece too small to be line
     lateral_per_image: np.ndarray  # (M,) points seen more than ``LineConfig.lateral_offset`` from the centre column
     stamp_limit: float = np.inf  # s: detections stamped later were skipped (too near the last joint state)
 
@@ -153,6 +153,9 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
     pts = _line_points(dets, spec.robot, params, c, joints, X, dt0, theta, spec.camera.skew, plane,
                        max(config.outlier_px, 8 * spec.pixel_sigma))
     p2 = plane.to_2d(pts.p)
+    stray = stray_points(p2)  # not line the reference follows: no residuals either
+    if stray.any():
+        pts, p2 = pts.without(stray), p2[~stray]
     # The cloud passes the chain's end cells by about a cell (their averages lie inside it): reach 5 cells.
     curve = ReferenceCurve.from_polyline(extended_past_points(order_points_along_curve(p2), p2, config.knot_spacing / 4,
                                                               reach=5 * REFERENCE_CELL_M), config.knot_spacing)
@@ -178,7 +181,9 @@ def build_line_data(spec: ProblemSpec, params: tuple[int, ...], detections: list
              curve.length, K)
     block = LineBlock(system, c is not None, len(c) if c is not None else 0, len(theta) if refine_intrinsics else 0)
     return LineData(block, priors, initial,
-                    {k: np.array([s]) for k, s in sig.items()}, len(dets), skipped, int(pts.bad.sum()),
+                    {k: np.array([s]) for k, s in sig.items()},
+                    int(np.count_nonzero(np.bincount(pts.image, minlength=len(dets)))),  # frames with points left
+                    skipped, int(pts.bad.sum()),
                     np.bincount(pts.image, np.abs(pts.rays[:, 0] * pts.depth) > config.lateral_offset,
                                 minlength=len(dets)).astype(int), float(joints[0][-1] - 2.0 * config.dt_prior_sigma))
 
@@ -229,6 +234,14 @@ class LinePoints:
     depth: np.ndarray  # (P,) m along the optical axis
     bad: np.ndarray  # (P0,) gross outliers dropped, over the points as received
     flange: tuple  # exposure_flange_poses of the images (T_base_flange (M, 4, 4), V, J_c, J_q, w2)
+
+    def without(self, drop: np.ndarray) -> "LinePoints":
+        """These points less ``drop`` (P,) bool, which join ``bad``; the images stay (some may hold none)."""
+        keep = ~drop
+        bad = self.bad.copy()
+        bad[np.flatnonzero(~self.bad)[drop]] = True
+        return replace(self, rays=self.rays[keep], image=self.image[keep], p=self.p[keep], R=self.R[keep],
+                       cc=self.cc[keep], depth=self.depth[keep], bad=bad)
 
 
 def _line_points(dets: list[LineDetection], robot, params, c, joints, X: np.ndarray, dt: float, theta: np.ndarray,

@@ -83,3 +83,36 @@ def test_a_stray_frames_points_off_the_line_are_left_out_of_the_reference():
     end_tangent_far = extended_past_points(clean, np.vstack([arc, stray]), 0.005)
     near_only = extended_past_points(clean, np.vstack([arc, stray]), 0.005, reach=0.075)
     assert length(near_only) < length(clean) + 0.16 and length(end_tangent_far) > length(clean) + 0.2
+
+
+def test_the_points_the_reference_leaves_out_as_strays_are_named():
+    """A dense arc, two points 4 cm off it, and a piece of 30 points 40 cm away (a first frame of line
+    elsewhere): the two and the 30 are strays (under 100 points and 1 % of the cloud), the arc is not."""
+    from eyesync.factors.line_curve import stray_points
+
+    rng = np.random.default_rng(4)
+    a = np.linspace(0.0, 4.0, 6000)
+    arc = np.column_stack([0.3 * np.cos(a), 0.3 * np.sin(a)]) + rng.normal(0, 5e-4, (len(a), 2))
+    two = np.array([[0.26, 0.04], [0.2605, 0.0402]])
+    piece = np.column_stack([np.linspace(0.7, 0.73, 30), np.full(30, 0.1)])
+    stray = stray_points(np.vstack([arc, two, piece]))
+    assert not stray[:len(arc)].any() and stray[len(arc):].all()
+    assert not stray_points(arc).any()
+
+
+def test_a_batch_of_the_example_with_the_followings_first_frame_left_off_the_reference(examples_dir):
+    """The example's messages logged by its 135th line frame (131 frames inside the joint states): the 131st
+    is the following's first, 40 cm from the test motion, a stray piece of the reference's cloud. Kept as
+    residuals its points had pulled the solve to da -0.74 rad, dz -0.23 (truth 0.01, 0.04); now it is left
+    out as the reference leaves it out: the batch of 130 frames (da 0.03, dz 0.04)."""
+    from eyesync.service.estimator import Estimator
+    from eyesync.service.log import read_log
+
+    recs = list(read_log(examples_dir / "three_phases.mcap"))
+    lines = [i for i, r in enumerate(recs) if r.topic == "camera/line"]
+    est = Estimator()
+    for r in recs[:lines[134] + 1]:
+        est.add(r.topic, r.data)
+    got = est.solve()
+    assert got["stats"]["line_detections_used"] == 130  # the stray frame has no point left
+    assert abs(got["rotation_error"]["value"] - 0.01) < 0.05 and abs(got["scale_error"]["value"] - 0.04) < 0.01
