@@ -621,6 +621,14 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         with zenoh.open(ZenohOptions(connect=[service.endpoint]).config()) as session:
             sub = session.declare_subscriber(key(args.prefix, args.robot, "estimate"), on_estimate)
             out["service_start_s"] = service.wait_alive(session, alive_key)
+            # Alive, it takes messages (nothing is lost), but its batch solver is ready ~1.6 s later (imports,
+            # compiled kernels): at 5x a log's board phase (~1.5 s) is over by then, and its first line frames
+            # had waited 1-3 s for a first answer. The figures here are of a ready service: wait for it.
+            t_ready = time.time()
+            while time.time() - t_ready < 60.0 and not (_query_json(session, status_key, 5.0) or {}).get(
+                    "batch_solver_ready", True):
+                time.sleep(0.05)
+            out["service_ready_s"] = out["service_start_s"] + time.time() - t_ready
             publisher = Publisher(args, log_path, service.endpoint, speed, workdir / "publisher.json", sim_seconds,
                                   loop_start, max_queue)
             sampler = Sampler(service.pid, args.sample_period, publisher)

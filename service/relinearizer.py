@@ -87,6 +87,7 @@ def _child(conn: Connection, nice: int = 0) -> None:
     kind, config = conn.recv()
     load_cached()  # the kernels' machine code now, not inside the first solve (at 5x: 4.3 s instead of 0.6)
     freeze_heap()
+    conn.send(("ready",))  # its first word (imports and kernels took ~1.6 s: the service's status says it)
     estimator = Estimator(config)
     received = 0
     # Line frames the next answer may have to fold in live, with their index in the stream (bounded: while
@@ -274,6 +275,7 @@ class Relinearizer:
     def _spawn(self) -> ChildProcess:
         child = ChildProcess("eyesync.service.relinearizer", [int(self._nice)], name="batch")
         child.send(("config", self._config))
+        self.ready = False  # until its first word: imports and cached kernels loaded
         return child
 
     def feed(self, messages: list[tuple[str, bytes]]) -> None:
@@ -304,6 +306,15 @@ class Relinearizer:
     def poll(self, timeout: float = 0.0) -> Solved | None:
         if not self._gave_up and not self._child.alive:
             self._restart()
+        if not self.ready:  # the child's first word comes before any answer
+            try:
+                if not self._child.poll(timeout if self.busy else 0.0):
+                    return None
+                self.ready = self._child.recv()[0] == "ready"
+            except (EOFError, OSError):
+                self._restart()
+                return None
+            timeout = 0.0
         if not self.busy or not self._child.poll(timeout):
             return None
         try:

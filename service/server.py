@@ -210,6 +210,7 @@ class EyesyncService:
         # frames the live fold had left for a batch solve when one was last asked for: new ones ask for one
         # early (the duty cycle gives way), e.g. past the board-only anchor's frame limit (service/incremental.py)
         self._held_at_request = 0
+        self._starved = False  # line frames came with no live estimate to fold them into
         self._held_early_requests = 0
         self._last_request = -np.inf  # monotonic s of the last batch solve asked for
         self._outbox: list[tuple[str, bytes]] = []  # accepted messages not yet sent to the batch solver
@@ -566,8 +567,17 @@ class EyesyncService:
         It gives way when the live estimate diverged, or when the live fold left line frames for a batch solve
         since the last request (past the board-only anchor's frame limit, or off the reference curve: only a
         batch solve brings them; the first solve with line data came up to ~330 ms late at 5x real time).
+        With no live estimate to fold line frames into at all it asks as soon as the solver is free: at 5x
+        real time the first answer, of the first board view or two, gave none, and the duty cycle held the
+        next back until the robot had followed the line for 1-3 s (its first ~125 frames that late).
         """
         if not self._batch_new_data or self._relin.busy or self.setup is None:
+            return
+        if self._starved and self._live is None:
+            self._forward()
+            self._relin.request()
+            self._batch_new_data, self._last_request, self._starved = False, now, False
+            self._held_at_request = self._ledger.counts["waiting_for_batch"]
             return
         duty = self._batch_s.last / self.cfg.relinearize_duty if len(self._batch_s) else 0.0
         period = max(self.cfg.relinearize_period, duty)
@@ -737,6 +747,7 @@ class EyesyncService:
             return
         if self._live is None:  # no line solution yet to fold them into: the next batch solve takes them
             ledger.not_folded(ready, now_ns)
+            self._starved = True  # ... as soon as the solver is free (_request_batch_if_due)
             return
         t0 = time.perf_counter()
         try:
@@ -949,6 +960,8 @@ class EyesyncService:
                 "next_views": next_views_advice(latest),
                 "log": str(self.log_path) if self.log_path else None,
                 "batch_solver_pid": self._relin.pid if self._relin else None,
+                # its imports and compiled kernels loaded (~1.6 s after a start): before, solves wait for it
+                "batch_solver_ready": bool(self._relin and self._relin.ready),
                 "batch_restarts": self._relin.restarts if self._relin else 0,
                 "children_lost": self.lost,
                 "worker_cpu_s": _thread_cpu_s(self._worker.native_id if self._worker else None),

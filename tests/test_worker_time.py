@@ -18,7 +18,7 @@ def test_long_passes_are_counted_by_threshold_and_by_the_phase_that_took_most():
     assert abs(d["busy_s"]["fold"] - 0.0075) < 1e-12 and abs(d["busy_s"]["publish"] - 0.020) < 1e-12
 
 
-def test_a_running_service_reports_its_worker_passes(tmp_path):
+def test_a_running_service_reports_its_worker_passes_and_its_batch_solver_ready(tmp_path):
     cfg = ServiceConfig(robot="wt", zenoh=ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]), log_dir=tmp_path)
     with EyesyncService(cfg) as service:
         t0 = time.monotonic()
@@ -27,6 +27,11 @@ def test_a_running_service_reports_its_worker_passes(tmp_path):
         time.sleep(0.3)
         w = service.status()["worker"]
         wall = time.monotonic() - t0
+        deadline = time.monotonic() + 30
+        while not service.status()["batch_solver_ready"] and time.monotonic() < deadline:
+            time.sleep(0.05)  # its imports and compiled kernels (~1.6 s)
+        ready = service.status()["batch_solver_ready"]
     assert w["passes"] > first["passes"] > 0  # the loop runs (it sleeps on its queue 1 ms at a time)
     assert 0 < sum(w["busy_s"].values()) <= wall
     assert set(w["busy_s"]) == set(WorkerTime.PHASES)
+    assert ready  # its first word came (status.batch_solver_ready)
