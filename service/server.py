@@ -66,6 +66,8 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
+_IDLE_S = 0.005  # s the worker sleeps at most on its queue (a camera message wakes it at once)
+_POLL_MIN_S = 0.0005  # s it sleeps at least while a frame waits for its joint states
 _JOINT_BATCH = 64  # joint states taken from Zenoh's channel and checked together
 _FORWARD_PERIOD = 0.01  # s between hand-overs of accepted messages to the log and batch processes
 # s between giving freed heap back to the OS (glibc keeps it: the service's RSS swung 290-360 MB with
@@ -171,6 +173,7 @@ class EyesyncService:
         self._clock = RobotClock()  # the last joint state's stamp: plausible stamps lie near it
         # (window size when measured, s): the joint sampling step; 1 ms, a conservative guess, until measured
         self._joint_step = (0, 1e-3)
+        self._joint_rate, self._joint_clock = 1.0, (-np.inf, None)  # robot s per wall s; (monotonic s, stamp)
         # SimpleQueue (C): queue.Queue's locks and conditions cost ~10 us a message at 5 kHz. Bounded by hand.
         self._queue: queue.SimpleQueue = queue.SimpleQueue()  # Setup and camera messages
         self._queued_bytes = 0  # their payload bytes (guarded by _queue_lock: Zenoh's threads and the worker)
@@ -615,20 +618,35 @@ class EyesyncService:
             pass
         # Keeping up: stop at the joint state a waiting frame needs, to fold it first. Behind, frames are
         # folded together anyway, and stopping would only cut the ingest into more passes.
-        taken, stopped = self._take_joint_states(deadline, np.inf if self._behind else self._ready_at())
+        taken, _ = self._take_joint_states(deadline, np.inf if self._behind else self._ready_at())
         n += taken
-        # Behind: messages were left waiting (the next passes fold frames together, adopt batch answers later).
-        self._behind = stopped or time.monotonic() >= deadline
+        # Behind: the budget ran out with messages left (the next passes fold frames together, adopt batch answers
+        # later). Stopped at a waiting frame's joint state is not behind: that frame is folded now, the rest of
+        # the channel taken next pass (counted behind, the frame had waited for a second one, ~4 ms).
+        self._behind = time.monotonic() >= deadline
         if n == 0:
             t0 = time.perf_counter()
             try:
-                item = self._next_queued(0.001)
+                item = self._next_queued(self._idle_timeout())
             except queue.Empty:
                 return time.perf_counter() - t0
             slept = time.perf_counter() - t0
             self._ingest(*item)
             return slept
         return 0.0
+
+    def _idle_timeout(self) -> float:
+        """How long the worker may sleep on the camera queue, nothing having come (a camera message wakes it at
+        once, a joint state does not): until the joint state the oldest waiting frame needs is due, at the
+        joint stream's rate (robot s per wall s); ``_IDLE_S`` when no frame waits (joint states wait in
+        Zenoh's channel meanwhile, taken in bulk). It had woken every 1 ms to take the few joint states come
+        since: at 5x real time 20k takes of ~3 states (~100 us each, mostly fixed numpy cost) for 61k states."""
+        if self._ledger.n_ready:  # frames to fold (held back to be folded together)
+            return _POLL_MIN_S
+        if not self._ledger.n_waiting:
+            return _IDLE_S
+        wait = (self._ready_at() - self._joints.last_stamp) / self._joint_rate
+        return min(max(wait, _POLL_MIN_S), _IDLE_S)
 
     def _take_joint_states(self, deadline: float, until_stamp: float = np.inf) -> tuple[int, bool]:
         """Ingest the joint states waiting in Zenoh's channel; how many, and whether it stopped before the end.
@@ -648,7 +666,12 @@ class EyesyncService:
                     return n, False
                 self._ingest_joint_states(batch, time.time_ns())
                 n += len(batch)
-                if self._joints.last_stamp >= until_stamp or time.monotonic() >= deadline:
+                now, (t_ref, s_ref) = time.monotonic(), self._joint_clock
+                if now - t_ref >= 0.1:  # the stream's rate over the last ~0.1 s (replays run faster than 1x)
+                    if s_ref is not None:
+                        self._joint_rate = min(max((self._joints.last_stamp - s_ref) / (now - t_ref), 0.05), 100.0)
+                    self._joint_clock = (now, self._joints.last_stamp)
+                if self._joints.last_stamp >= until_stamp or now >= deadline:
                     return n, True
         except zenoh.ZError:  # "channel is empty and closed": the subscriber was undeclared (stop())
             self._joint_samples = None
