@@ -99,7 +99,7 @@ def format_estimate(est: dict) -> str:
 
 
 def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_json: bool, status: bool,
-              period: float = 1.0, out=print, warn=None) -> None:
+              period: float = 1.0, out=None, warn=None) -> None:
     """Print the estimate (and status) once, or with ``watch`` every ``period`` s until interrupted.
 
     Once, no answer is an EyesyncError; watching, it is a line (``{"error": ...}`` with ``as_json``) and
@@ -107,6 +107,9 @@ def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_js
     """
     check_id("robot id", robot)
     warn = warn or (lambda line: print(line, file=sys.stderr, flush=True))
+    # Each answer a line at once, also into a pipe (``--watch | jq``): block-buffered, a watch's first lines
+    # came ~80 answers late.
+    out = out or (lambda line: print(line, flush=True))
     session = open_session(options)
     try:
         while True:

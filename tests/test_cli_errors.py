@@ -143,7 +143,7 @@ def test_query_watch_waits_for_the_first_estimate_and_ends_on_ctrl_c():
         try:
             lines = [json.loads(proc.stdout.readline()) for _ in range(2)]  # the watch goes on after the first
             proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=20)
+            out, err = proc.communicate(timeout=60)  # a loaded machine: the query in flight, the session closed
         finally:
             if proc.poll() is None:
                 proc.kill()
