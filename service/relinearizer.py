@@ -87,7 +87,10 @@ def _child(conn: Connection, nice: int = 0) -> None:
     kind, config = conn.recv()
     load_cached()  # the kernels' machine code now, not inside the first solve (at 5x: 4.3 s instead of 0.6)
     freeze_heap()
-    conn.send(("ready",))  # its first word (imports and kernels took ~1.6 s: the service's status says it)
+    try:
+        conn.send(("ready",))  # its first word (imports and kernels took ~1.6 s: the service's status says it)
+    except OSError:  # the service stopped meanwhile (a broken pipe): nothing to serve
+        return
     estimator = Estimator(config)
     received = 0
     # Line frames the next answer may have to fold in live, with their index in the stream (bounded: while
