@@ -322,10 +322,18 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_query(args) -> int:
+    import signal
+    import threading
+
     from eyesync.clients.query import run_query
 
+    stop = threading.Event()
+    if args.watch:  # Ctrl-C ends the watch between two queries (``run_query``)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
     try:
-        run_query(args.robot, args.prefix, _zenoh_options(args), args.watch, args.json, args.status, args.period)
+        run_query(args.robot, args.prefix, _zenoh_options(args), args.watch, args.json, args.status, args.period,
+                  stop=stop)
     except KeyboardInterrupt:
         if not args.watch:
             raise

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
-import time
+import threading
 
 import zenoh
 
@@ -99,12 +99,16 @@ def format_estimate(est: dict) -> str:
 
 
 def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_json: bool, status: bool,
-              period: float = 1.0, out=None, warn=None) -> None:
-    """Print the estimate (and status) once, or with ``watch`` every ``period`` s until interrupted.
+              period: float = 1.0, out=None, warn=None, stop: threading.Event | None = None) -> None:
+    """Print the estimate (and status) once, or with ``watch`` every ``period`` s until ``stop`` is set
+    (the CLI sets it on Ctrl-C) or interrupted.
 
     Once, no answer is an EyesyncError; watching, it is a line (``{"error": ...}`` with ``as_json``) and
-    the watch goes on, so it can be started before the service or its first estimate.
+    the watch goes on, so it can be started before the service or its first estimate. A stop ends the
+    watch between two queries: a KeyboardInterrupt inside a query left Zenoh's session close waiting for
+    it (the query never exited, in 2 of 2 test-suite runs on a loaded machine).
     """
+    stop = stop or threading.Event()
     check_id("robot id", robot)
     warn = warn or (lambda line: print(line, file=sys.stderr, flush=True))
     # Each answer a line at once, also into a pipe (``--watch | jq``): block-buffered, a watch's first lines
@@ -112,14 +116,14 @@ def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_js
     out = out or (lambda line: print(line, flush=True))
     session = open_session(options)
     try:
-        while True:
+        while not stop.is_set():
             try:
                 est = fetch(robot, prefix, options, session=session, warn=warn)
             except EyesyncError as err:
                 if not watch:
                     raise
                 out(json.dumps({"error": str(err)}) if as_json else f"({err})")
-                time.sleep(period)
+                stop.wait(period)
                 continue
             if as_json:
                 body = {"estimate": est}
@@ -132,6 +136,6 @@ def run_query(robot: str, prefix: str, options: ZenohOptions, watch: bool, as_js
                     out(json.dumps(fetch(robot, prefix, options, "status", session=session, warn=warn), indent=1))
             if not watch:
                 return
-            time.sleep(period)
+            stop.wait(period)
     finally:
         session.close()
