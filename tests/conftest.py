@@ -19,3 +19,14 @@ def examples_dir() -> Path:
     if not EXAMPLES.is_dir():
         pytest.skip(f"contract example logs not found at {EXAMPLES}")
     return EXAMPLES
+
+
+@pytest.fixture(scope="module")
+def example_messages() -> list[tuple[str, bytes]]:
+    """The three-phase example log's input messages (topic, payload) in log order."""
+    from eyesync.service.log import read_log
+
+    path = EXAMPLES / "three_phases.mcap"
+    if not path.exists():
+        pytest.skip(f"{path} is absent (the example logs beside the repository)")
+    return [(r.topic, r.data) for r in read_log(path) if r.topic != "estimate"]

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +10,8 @@ from eyesync.service.estimator import Estimator, EstimatorConfig
 from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, refold_at
 from eyesync.service.joint_buffer import JointWindow, SeqWindow
-from eyesync.service.log import read_log
 from eyesync.service.messages import parse
+from example_solves import sigma_distances, solved
 from eyesync.simdata.line import LineScenario, simulate_line
 
 
@@ -270,40 +269,18 @@ def test_an_undetermined_live_system_names_its_free_unknowns(three_quarters):
 
 # --- the live fold against the batch of the same data on the example log (benchmarks/live_fold_accuracy.py) ---
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "three_phases.mcap"
-
-
-@pytest.fixture(scope="module")
-def example_messages():
-    if not EXAMPLE.exists():
-        pytest.skip(f"{EXAMPLE} is absent (the example logs beside the repository)")
-    return [(r.topic, r.data) for r in read_log(EXAMPLE) if r.topic != "estimate"]
-
-
-def _solved(messages):
-    """``Estimator`` of ``messages`` solved, its Estimate, and its accepted line frames with their index."""
-    est, lines = Estimator(), []
-
-    def on_message(i, topic, accepted):
-        if accepted and topic == "camera/line":
-            lines.append((i, est.lines[-1]))
-
-    est.add_all(messages, on_message)
-    return est, est.solve(), lines
-
-
 def _live_vs_batch(messages, cut: int, n: int, watched: bool):
     """The batch before line frame ``cut`` as the anchor, the next ``n`` frames folded one at a time as the live
     service does (``watched``: with its further Gauss-Newton passes when due); the live estimate's distance from
     the batch of the same data, in that batch's sigmas (X translation per axis, dt, dz, da)."""
     line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
-    est, anchor_est, _ = _solved(messages[:line_at[cut]])
+    est, anchor_est, _ = solved(messages[:line_at[cut]])
     anchor = est.last_line_anchor
     # Up to the joint state that makes the n-th frame ready (joints_after samples past stamp + dt)
     ready = parse(*messages[line_at[cut + n - 1]]).stamp + anchor.state.dt + 0.04
     m = next(i for i in range(line_at[cut + n - 1], len(messages))
              if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
-    same_est, same, lines = _solved(messages[:m])
+    same_est, same, lines = solved(messages[:m])
     frames = [f for f in lines if not used_by_batch(f[0], f[1].stamp, n_messages=line_at[cut],
                                                      stamp_limit=anchor.stamp_limit)]
     joints = (same_est.joints.stamps, same_est.joints.positions)
@@ -318,14 +295,7 @@ def _live_vs_batch(messages, cut: int, n: int, watched: bool):
                 if g[0] in folded:
                     again, _ = refold_at(again.anchor, [g], joints, again)
             live = again
-    got = live.estimate(anchor_est)
-    d = {f"X_t{a}": abs(x - y) / s for a, x, y, s in zip("xyz", np.asarray(got["T_flange_camera"])[:3, 3],
-                                                        np.asarray(same["T_flange_camera"])[:3, 3],
-                                                        same["hand_eye_sigma"]["trans"])}
-    for name in ("time_offset", "scale_error", "rotation_error"):
-        if got[name]["value"] is not None and same[name]["value"] is not None:
-            d[name] = abs(got[name]["value"] - same[name]["value"]) / same[name]["sigma"]
-    return d, live, anchor
+    return sigma_distances(live.estimate(anchor_est), same), live, anchor
 
 
 def test_live_fold_where_the_following_joins_the_test_motion_stays_with_the_batch(example_messages):

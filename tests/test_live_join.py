@@ -9,58 +9,29 @@ the live fold's continued reference gives the batch's own answer.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
-import pytest
 
 import eyesync.service.line_problem as line_problem
-from eyesync.service.estimator import Estimator
 from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, joint_step, joints_after, refold_at
-from eyesync.service.log import read_log
 from eyesync.service.messages import parse
+from example_solves import sigma_distances, solved
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "three_phases.mcap"
 CUT = 130  # line frames before the anchor: the whole test motion; frame 130 is the following's first, 40 cm away
 FRAMES = 30  # folded: the following determines da from ~frame 150 on
 
 
-def _solved(messages):
-    """``Estimator`` of ``messages`` solved, its Estimate, and its accepted line frames with their index."""
-    est, lines = Estimator(), []
-
-    def on_message(i, topic, accepted):
-        if accepted and topic == "camera/line":
-            lines.append((i, est.lines[-1]))
-
-    est.add_all(messages, on_message)
-    return est, est.solve(), lines
-
-
-def _distances(a: dict, b: dict) -> dict:
-    """|a - b| in b's sigmas: X translation per axis, dt, dz, da."""
-    d = {f"X_t{k}": abs(x - y) / s for k, x, y, s in zip("xyz", np.asarray(a["T_flange_camera"])[:3, 3],
-                                                        np.asarray(b["T_flange_camera"])[:3, 3],
-                                                        b["hand_eye_sigma"]["trans"])}
-    for name in ("time_offset", "scale_error", "rotation_error"):
-        d[name] = abs(a[name]["value"] - b[name]["value"]) / b[name]["sigma"]
-    return d
-
-
-def test_the_live_fold_across_the_join_is_the_batch_but_the_anchors_bend(monkeypatch):
-    if not EXAMPLE.exists():
-        pytest.skip(f"{EXAMPLE} is absent (the example logs beside the repository)")
-    messages = [(r.topic, r.data) for r in read_log(EXAMPLE) if r.topic != "estimate"]
+def test_the_live_fold_across_the_join_is_the_batch_but_the_anchors_bend(monkeypatch, example_messages):
+    messages = example_messages
     line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
-    est, anchor_est, _ = _solved(messages[:line_at[CUT]])
+    est, anchor_est, _ = solved(messages[:line_at[CUT]])
     anchor = est.last_line_anchor
     joint_stamps = [parse(*m).stamp for m in messages if m[0] == "joint_states"]
     step = joint_step(np.asarray(joint_stamps))
     ready = parse(*messages[line_at[CUT + FRAMES - 1]]).stamp + anchor.state.dt + joints_after(step) * step
     m = next(i for i in range(line_at[CUT + FRAMES - 1], len(messages))
              if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
-    same_est, same, lines = _solved(messages[:m])
+    same_est, same, lines = solved(messages[:m])
     frames = [f for f in lines if not used_by_batch(f[0], f[1].stamp, n_messages=line_at[CUT],
                                                      stamp_limit=anchor.stamp_limit)]
     joints = (same_est.joints.stamps, same_est.joints.positions)
@@ -80,7 +51,7 @@ def test_the_live_fold_across_the_join_is_the_batch_but_the_anchors_bend(monkeyp
     assert abs(t) > 2e-2  # the following moved da by most of the anchor's sigma: the bend is 2-3 sigma
     dz = got["scale_error"]["value"] - same["scale_error"]["value"]
     assert -0.5 * same["scale_error"]["sigma"] < dz < bend + 0.5 * same["scale_error"]["sigma"], (dz, bend)
-    d = _distances(got | {"scale_error": same["scale_error"]}, same)
+    d = sigma_distances(got | {"scale_error": same["scale_error"]}, same)
     assert max(d.values()) < 1.0, d  # X, dt and da as the batch
 
     class LiveReference:  # the batch's line block takes the live fold's curve as its reference
@@ -89,6 +60,6 @@ def test_the_live_fold_across_the_join_is_the_batch_but_the_anchors_bend(monkeyp
             return live.curve
 
     monkeypatch.setattr(line_problem, "ReferenceCurve", LiveReference)
-    _, on_live, _ = _solved(messages[:m])
-    d = _distances(on_live, same)
+    _, on_live, _ = solved(messages[:m])
+    d = sigma_distances(on_live, same)
     assert max(d.values()) < 0.5, d

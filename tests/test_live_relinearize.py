@@ -9,52 +9,17 @@ sigmas from the batch of the same data 6 and 12 frames on; with a pass whenever 
 from __future__ import annotations
 
 import collections
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from eyesync.factors.errors import EyesyncError
-from eyesync.service.estimator import Estimator
 from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, refold_at
-from eyesync.service.log import read_log
 from eyesync.service.messages import parse
 from eyesync.service.relinearizer import _refold
 from eyesync.service.server import ServiceConfig
-
-EXAMPLE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "three_phases.mcap"
-
-
-@pytest.fixture(scope="module")
-def example_messages():
-    if not EXAMPLE.exists():
-        pytest.skip(f"{EXAMPLE} is absent (the example logs beside the repository)")
-    return [(r.topic, r.data) for r in read_log(EXAMPLE) if r.topic != "estimate"]
-
-
-def _solved(messages):
-    """``Estimator`` of ``messages`` solved, its Estimate, and its accepted line frames with their index."""
-    est, lines = Estimator(), []
-
-    def on_message(i, topic, accepted):
-        if accepted and topic == "camera/line":
-            lines.append((i, est.lines[-1]))
-
-    est.add_all(messages, on_message)
-    return est, est.solve(), lines
-
-
-def _sigma_distances(got: dict, batch: dict) -> dict:
-    """|live - batch| in the batch's sigmas: X translation per axis, dt, dz, da."""
-    d = {f"X_t{a}": abs(x - y) / s for a, x, y, s in zip("xyz", np.asarray(got["T_flange_camera"])[:3, 3],
-                                                        np.asarray(batch["T_flange_camera"])[:3, 3],
-                                                        batch["hand_eye_sigma"]["trans"])}
-    for name in ("time_offset", "scale_error", "rotation_error"):
-        if got[name]["value"] is not None and batch[name]["value"] is not None:
-            d[name] = abs(got[name]["value"] - batch[name]["value"]) / batch[name]["sigma"]
-    return d
-
+from example_solves import sigma_distances, solved
 
 def _watched_live(messages, cut: int, n: int):
     """The batch of the messages before line frame ``cut`` as the anchor; the messages up to the joint state that
@@ -63,12 +28,12 @@ def _watched_live(messages, cut: int, n: int):
     moved dt past the joint states there are), a further pass folded whenever ``relinearization_due``. Returns
     the live updater, its anchor's Estimate, and the batch Estimate of the same messages."""
     line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
-    est, anchor_est, _ = _solved(messages[:line_at[cut]])
+    est, anchor_est, _ = solved(messages[:line_at[cut]])
     anchor = est.last_line_anchor
     ready = parse(*messages[line_at[cut + n - 1]]).stamp + anchor.state.dt + 0.04  # joints_after at 250 Hz, and some
     m = next(i for i in range(line_at[cut + n - 1], len(messages))
              if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
-    same_est, same, lines = _solved(messages[:m])
+    same_est, same, lines = solved(messages[:m])
     frames = {i: f for i, f in lines if not used_by_batch(i, f.stamp, n_messages=line_at[cut],
                                                           stamp_limit=anchor.stamp_limit)}
     stamps, positions = same_est.joints.stamps, same_est.joints.positions
@@ -99,8 +64,8 @@ def _watched_live(messages, cut: int, n: int):
 def test_passes_follow_a_weak_early_anchor_to_the_batch_of_the_same_data(example_messages, n):
     live, anchor_est, same = _watched_live(example_messages, 14, n)
     assert live.frames >= n and live.relinearized_frames > 0  # the frames are in, after further passes
-    assert max(_sigma_distances(anchor_est, same).values()) > 10  # the anchor is far from the same data's batch
-    d = _sigma_distances(live.estimate(anchor_est), same)
+    assert max(sigma_distances(anchor_est, same).values()) > 10  # the anchor is far from the same data's batch
+    d = sigma_distances(live.estimate(anchor_est), same)
     assert max(d.values()) < 3.0, d
     assert live.refolded <= 5 * live.frames  # the passes' cost: a few folds a frame
 
@@ -109,12 +74,12 @@ def test_the_solver_process_takes_the_passes_due_before_it_answers(example_messa
     # Its refold of the frames after the snapshot (at 5x real time 200-400): one linear fold on this anchor would
     # leave the service's worker to fold them all again a few times.
     line_at = [i for i, (t, _) in enumerate(example_messages) if t == "camera/line"]
-    est, anchor_est, _ = _solved(example_messages[:line_at[14]])
+    est, anchor_est, _ = solved(example_messages[:line_at[14]])
     ready = parse(*example_messages[line_at[14 + 11]]).stamp + est.last_line_anchor.state.dt + 0.04
     m = next(i for i in range(line_at[25], len(example_messages))
              if example_messages[i][0] == "joint_states" and parse(*example_messages[i]).stamp >= ready) + 1
-    same_est, same, lines = _solved(example_messages[:m])
+    same_est, same, lines = solved(example_messages[:m])
     got = _refold(est.last_line_anchor, same_est, collections.deque(lines), line_at[14])
     assert got.live.relinearized_frames > 0 and len(got.folded) == got.live.frames >= 12
-    d = _sigma_distances(got.live.estimate(anchor_est), same)
+    d = sigma_distances(got.live.estimate(anchor_est), same)
     assert max(d.values()) < 3.0, d
