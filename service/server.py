@@ -576,29 +576,24 @@ class EyesyncService:
         """
         if not self._batch_new_data or self._relin.busy or self.setup is None:
             return
-        if self._starved and self._live is None:
-            self._forward()
-            self._relin.request()
-            self._batch_new_data, self._last_request, self._starved = False, now, False
-            self._held_at_request = self._ledger.counts["waiting_for_batch"]
-            return
+        starved = self._starved and self._live is None
         duty = self._batch_s.last / self.cfg.relinearize_duty if len(self._batch_s) else 0.0
         period = max(self.cfg.relinearize_period, duty)
         diverged = self._divergence["sigma"] > self.cfg.diverge_sigma
         held = self._ledger.counts["waiting_for_batch"] != self._held_at_request
         if diverged or held:
             period = self.cfg.relinearize_period
-        period = min(period, max(self.cfg.max_batch_interval, self.cfg.relinearize_period))
+        period = 0.0 if starved else min(period, max(self.cfg.max_batch_interval, self.cfg.relinearize_period))
         if now - self._last_request < period:
             return
-        if now - self._last_request < max(self.cfg.relinearize_period, duty):  # the duty cycle gave way
+        if not starved and now - self._last_request < max(self.cfg.relinearize_period, duty):  # duty gave way
             if diverged or not held:
                 self._divergence["early_relinearizations" if diverged else "late_relinearizations"] += 1
             else:
                 self._held_early_requests += 1
         self._forward()  # everything accepted so far is in the solve
         self._relin.request()
-        self._batch_new_data, self._last_request = False, now
+        self._batch_new_data, self._last_request, self._starved = False, now, False
         self._held_at_request = self._ledger.counts["waiting_for_batch"]
 
     def _take_messages(self, budget_s: float = 0.002) -> float:
