@@ -3,9 +3,10 @@
 The issue "The live service" asks for real time and 5x real time with joint
 states at 1 kHz and line detections of 30 points at 50 Hz, and for:
 
-- p50/p99 of the per-frame update time (goal p99 < 5 ms on the 2-core machine);
+- p50/p99 of the per-frame update time (issue 14's goal: p99 <= 1 ms at 1x and
+  5x; the CPU time of the same folds beside it);
 - the latency from a line detection's publication to the first Estimate that
-  includes it (goal p99 < 20 ms);
+  includes it (goal p99 <= 10 ms at 5x, issue 14; 20 ms otherwise);
 - messages dropped (goal 0 at real time);
 - the service's CPU use;
 - its resident memory over a simulated hour (goal: flat, under +50 MB).
@@ -100,7 +101,8 @@ CAMERA_FPS = 50.0
 LINE_POINTS = 30
 PHASES_1_2_S = 20.7  # board views + test motion + the moves between them (measured at seed 7, 1 kHz)
 SECONDS_PER_LAP = 1.84  # one 1-m pass at 0.7 m/s with its ramps and hold (measured: 30 laps ~ 55.2 s)
-GOALS = {"update_p99_s": 5e-3, "latency_p99_s": 20e-3, "dropped_at_1x": 0, "memory_growth_mb_per_hour": 50.0}
+# Issue 14's goals: update p99 <= 1 ms at 1x and 5x, detection-to-estimate p99 <= 10 ms at 5x (20 ms otherwise).
+GOALS = {"update_p99_s": 1e-3, "latency_p99_s": 20e-3, "latency_p99_5x_s": 10e-3, "dropped_at_1x": 0, "memory_growth_mb_per_hour": 50.0}
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -680,6 +682,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "estimates_received": len(estimates),
         "drained": drained == "drained", "drain_state": drained, "drain_s": t_drained - t_published,
         "update_source": update_source, "update_s": status.get(update_source),
+        "update_cpu_s": status.get("frame_update_cpu_s"),  # the same folds' CPU time in the worker thread
         "service_updates": status.get("updates"),
         "service_publish_s": status.get("publish_s"), "service_batch_solve_s": status.get("batch_solve_s"),
         "service_batch_adopt_s": status.get("batch_adopt_s"),
@@ -737,13 +740,14 @@ def checks(runs: list[dict], memory_run: dict | None) -> list[dict]:
     for r in runs:
         s = r["speed"]
         upd = r["update_s"] or {}
-        out.append({"check": f"{s:g}x: per-frame update p99 < 5 ms ({r['update_source']})",
-                    "value_s": upd.get("p99"), "pass": upd.get("p99") is not None
-                    and upd["p99"] < GOALS["update_p99_s"]})
+        goal = GOALS["update_p99_s"]
+        out.append({"check": f"{s:g}x: per-frame update p99 <= {goal * 1e3:g} ms ({r['update_source']})",
+                    "value_s": upd.get("p99"), "pass": upd.get("p99") is not None and upd["p99"] <= goal})
         lat = r["latency_s"] or {}
-        out.append({"check": f"{s:g}x: detection-to-estimate latency p99 < 20 ms, every detection included",
+        goal = GOALS["latency_p99_5x_s"] if s == 5 else GOALS["latency_p99_s"]
+        out.append({"check": f"{s:g}x: detection-to-estimate latency p99 <= {goal * 1e3:g} ms, every detection included",
                     "value_s": lat.get("p99"), "never_included": r["lines_never_in_an_estimate"],
-                    "pass": lat.get("p99") is not None and lat["p99"] < GOALS["latency_p99_s"]
+                    "pass": lat.get("p99") is not None and lat["p99"] <= goal
                     and r["lines_never_in_an_estimate"] == 0})
         if s == 1:
             out.append({"check": "1x: no message dropped", "value": r["dropped"]["total"],
@@ -818,6 +822,10 @@ def report(result: dict) -> str:
             lines.append(f"{speed} worker: {w['passes']} passes, busy s: {busy}; passes over 5 / 10 / 20 ms: "
                          f"{' / '.join(str(n) for n in w['passes_over_ms'].values())} "
                          f"(over 5 ms, by the phase that took most: {w['passes_over_5_ms_by_phase']})")
+        cpu = r.get("update_cpu_s")
+        if cpu:  # the wall time beyond it is the machine's: the worker descheduled or waiting for the GIL
+            lines.append(f"{speed} per-frame update, CPU time of the worker thread p50 / p99 / max (ms): "
+                         f"{_ms(cpu, 'p50')} / {_ms(cpu, 'p99')} / {_ms(cpu, 'max')}")
     if result.get("memory_run"):
         mr = result["memory_run"]
         lines.append("")

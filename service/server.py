@@ -191,6 +191,9 @@ class EyesyncService:
         self._replayed = 0
         self._logs_set_aside = 0  # old logs unreadable at start (renamed *.corrupt)
         self._frame_update_s = _Recent(20_000)
+        # The same folds' CPU time in this thread: what the wall time has beyond it is the machine's (the
+        # worker descheduled, or waiting for the GIL), not the fold's cost.
+        self._frame_update_cpu_s = _Recent(20_000)
         self._worker_time = WorkerTime()  # where the worker's passes spend their time (status "worker")
         self._publish_s = _Recent(20_000)
         self._arrival_to_estimate_s = _Recent(20_000)
@@ -767,7 +770,7 @@ class EyesyncService:
             ledger.not_folded(ready, now_ns)
             self._starved = True  # ... as soon as the solver is free (_request_batch_if_due)
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             fold = self._fold(ready)
         except EyesyncError as err:
@@ -775,9 +778,10 @@ class EyesyncService:
                 self._last_error = f"live update: {err}"
             ledger.not_folded(ready, now_ns)
             return
-        dt_s = time.perf_counter() - t0
+        dt_s, cpu_s = time.perf_counter() - t0, time.thread_time() - c0
         for _ in ready:
             self._frame_update_s.append(dt_s / len(ready))
+            self._frame_update_cpu_s.append(cpu_s / len(ready))
         ledger.folded(ready, kept=fold.kept, now_ns=now_ns)
         self._dirty = True
 
@@ -956,6 +960,7 @@ class EyesyncService:
                 "frames": dict(self._ledger.status(time.time_ns()), early_batch_for_held=self._held_early_requests),
                 "joint_window": {"size": len(self._joints), "dropped_old": self._joints.dropped_old},
                 "frame_update_s": _percentiles(self._frame_update_s.values()),
+                "frame_update_cpu_s": _percentiles(self._frame_update_cpu_s.values()),
                 "worker": self._worker_time.as_dict(),
                 "publish_s": _percentiles(self._publish_s.values()),
                 "batch_solve_s": _percentiles(self._batch_s.values()),

@@ -278,6 +278,8 @@ def test_live_line_frames_folded_and_final_equals_batch(tmp_path):
     assert status["frames"]["folded"] > 50, status["frames"]  # the later laps revisit the line the batch solves reconstructed
     assert any(x["frames_folded_since_batch"] > 0 for x in live_seen)  # published between batch solves
     assert status["frame_update_s"]["n"] >= status["frames"]["folded"]
+    cpu, wall = status["frame_update_cpu_s"], status["frame_update_s"]
+    assert cpu["n"] == wall["n"] and 0 < cpu["p50"] <= 1.1 * wall["p50"]  # a fold's CPU time is within its wall time
     assert status["accepted"]["camera/line"] == sum(t == "camera/line" for t, _, _ in messages)
     assert status["rejected"]["total"] == 0 and status["dropped_queue_full"] == 0
     assert status["frames"]["waiting_for_batch"] == 0  # new line continues the reference: no frame waits
