@@ -6,9 +6,16 @@ talk to it, the CLI) and ``eyesync.simdata`` (synthetic data with truth), so not
 environment named ``service`` or ``factors`` is shadowed.
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
 
-try:
-    __version__ = _version("eyesync")
-except PackageNotFoundError:  # run from a checkout that was not installed
-    __version__ = "0+unknown"
+def __getattr__(name: str):
+    """``__version__``, looked up at its first use: importlib.metadata costs ~30 ms at every start."""
+    if name != "__version__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("eyesync")
+    except PackageNotFoundError:  # run from a checkout that was not installed
+        value = "0+unknown"
+    globals()["__version__"] = value
+    return value

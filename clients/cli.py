@@ -23,6 +23,7 @@ from eyesync.factors.errors import EyesyncError
 
 
 KINEMATIC_MODES = ("auto", "fixed", "offsets", "dh")  # service/graph.py (not imported here: --help stays light)
+ZENOH_DEFAULT_ENDPOINT = "tcp/127.0.0.1:17447"  # service/zenoh_io.py's DEFAULT_ENDPOINT (not imported: zenoh, ~13 ms)
 
 
 def _add_kinematics_arg(p) -> None:
@@ -438,13 +439,11 @@ def _cmd_bridge(args) -> int:
 
 
 def _add_zenoh_args(p) -> None:
-    from eyesync.service.zenoh_io import DEFAULT_ENDPOINT
-
     p.add_argument("--robot", default="robot1", help="robot id (letters, digits, _ and -)")
     p.add_argument("--prefix", default="eyesync", help="key prefix")
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh configuration file (Zenoh's json5 format; default: the file named by $ZENOH_CONFIG, "
-                        f"else a peer on {DEFAULT_ENDPOINT} with multicast scouting off); --mode, --listen and "
+                        f"else a peer on {ZENOH_DEFAULT_ENDPOINT} with multicast scouting off); --mode, --listen and "
                         "--connect go on top of it")
     p.add_argument("--mode", choices=["peer", "client", "router"], help="zenoh mode (default: the config's, or peer)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -486,9 +485,17 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the version is looked up only when asked for (importlib.metadata: ~30 ms a start)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {eyesync.__version__}")  # on stdout, as argparse's own version action
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="eyesync", description=__doc__.splitlines()[0])
-    p.add_argument("--version", action="version", version=f"%(prog)s {eyesync.__version__}")
+    p.add_argument("--version", action=_VersionAction, nargs=0, help="show the version and exit")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)  # subparsers are _Parser too (argparse's default)
 

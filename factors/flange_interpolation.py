@@ -15,7 +15,6 @@ pose, which is how a factor sees dt.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def interpolate_flange(stamps: np.ndarray, T_base_flange: np.ndarray, t: np.ndarray):
@@ -42,6 +41,8 @@ def interpolate_flange(stamps: np.ndarray, T_base_flange: np.ndarray, t: np.ndar
     i0 : ndarray of int, shape (N,)
         Index of the earlier sample.
     """
+    from scipy.spatial.transform import Rotation  # here: a board log's solve never loads scipy.spatial (~80 ms)
+
     t = np.asarray(t, float)
     i0 = np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(stamps) - 2)
     t0, t1 = stamps[i0], stamps[i0 + 1]

@@ -23,7 +23,6 @@ from functools import partial
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from eyesync.factors.board_factor import skew_rows
 from eyesync.factors.flange_interpolation import interpolate_flange
@@ -82,6 +81,8 @@ def pose_pair_residual(T_camera_target: np.ndarray, stamps: np.ndarray, flange_s
         ``"X"``, ``"T_base_target"``, ``"T_base_flange"`` (the interpolated flange pose): (N, 6, 6),
         right-tangent ``[w, v]``; ``"dt"``: (N, 6, 1); ``"s"``: (N,) interpolation fractions.
     """
+    from scipy.spatial.transform import Rotation  # here: a board log's solve never loads scipy.spatial (~80 ms)
+
     A, V, s, _ = interpolate_flange(flange_stamps, T_base_flange, stamps + dt)
     T_bc = A @ X
     R_bc_T = np.transpose(T_bc[:, :3, :3], (0, 2, 1))

@@ -21,8 +21,6 @@ import logging
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, TextIO
@@ -202,6 +200,9 @@ def _solve_one(path: str, out_dir: str, config: EstimatorConfig | None, bag=None
 
 def _solve_in_processes(todo: list[str], out_dir: str, jobs: int, config: EstimatorConfig | None,
                         report: Callable[[LogResult], None], bag=None, log_estimates: bool = False) -> None:
+    from concurrent.futures import ProcessPoolExecutor, as_completed  # here: one log needs no pool
+    from concurrent.futures.process import BrokenProcessPool
+
     left: list[str] = []
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futures = {pool.submit(_solve_one, p, out_dir, config, bag, log_estimates): p for p in todo}

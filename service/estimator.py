@@ -19,20 +19,17 @@ import numpy as np
 from eyesync.factors.board_factor import board_residual
 from eyesync.factors.errors import EyesyncError
 from eyesync.service.estimate import make_estimate
-from eyesync.factors.line_curve import PlaneFrame, ReferenceCurve
 from eyesync.service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
                            ProblemSpec, build_board_problem, flange_key)
 from eyesync.service.joint_buffer import JointBuffer, SeqWindow
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               accept_setup, check_seq, joint_state_in_robot_order, parse)
-from eyesync.service.dense_solver import consider_covariance, levenberg_marquardt_dense
-from eyesync.service.incremental import LineAnchor
-from eyesync.service.line_summary import LineSummary, summarize_images
 from eyesync.service.line_problem import MIN_LINE_DETECTIONS, LineConfig, build_line_data, detections_inside_joints
-from eyesync.service.line_system import LineState, LineSystem
 from eyesync.service.kinematic_model import copy_values, fit_board
 from eyesync.service.messages import FlangePose, TargetPose
 from eyesync.service.pose_inputs import PoseInputConfig, PoseInputs, solve_pose_inputs
+# The line solve's own modules (the live anchor, the line system, the summaries, the dense solver) are
+# imported where a solve with line data needs them: a board log's `eyesync solve` never loads them.
 from eyesync.service.plausibility import RobotClock, accept_joint_batch, accept_line_batch, check_message, check_setup
 
 log = logging.getLogger(__name__)
@@ -445,6 +442,10 @@ class Estimator:
 
     def _board_anchor(self, spec: ProblemSpec, problem, values: gtsam.Values, cov) -> LineAnchor | None:
         """The live service's anchor before line data: the board solution with dt, dz, da at their priors."""
+        from eyesync.factors.line_curve import PlaneFrame
+        from eyesync.service.incremental import LineAnchor
+        from eyesync.service.line_system import LineState, LineSystem
+
         cfg = self.config.line
         spec = dataclasses.replace(spec, joint_sigma=max(spec.joint_sigma, self.config.min_joint_sigma))
         c = values.atVector(OFFSETS_KEY) if values.exists(OFFSETS_KEY) else None
@@ -473,6 +474,8 @@ class Estimator:
         With ``line_kinematics`` "contract" the board views join the line solve at the calibrated robot, held:
         every number is then fitted with exactly the robot ``Estimate.kinematics`` publishes.
         """
+        from eyesync.service.incremental import LineAnchor
+
         dense_spec = spec
         joints = (self.joints.stamps, self.joints.positions)
         dt0 = float(board_values.atVector(DT_KEY)[0]) if board_values.exists(DT_KEY) else 0.0
@@ -536,6 +539,8 @@ class Estimator:
         the board solution's covariance, and that uncertainty moves X, dt, dz, da too (measured on the Table-2
         robot: without it the distance's sigma was 0.03 mm against errors of 1 mm).
         """
+        from eyesync.service.dense_solver import consider_covariance
+
         board_problem, c, cov_c = held
         params = tuple(board_problem.kinematic_params)
         block = dataclasses.replace(data.block, system=dataclasses.replace(data.block.system, robot=spec.robot,
@@ -556,6 +561,8 @@ class Estimator:
 
     def _summarize_oldest(self, block, values: gtsam.Values, lateral_per_image: np.ndarray) -> None:
         """Summarize the oldest line frames (down to 80 % of ``max_line_frames``) and forget them."""
+        from eyesync.service.line_summary import summarize_images
+
         lines = sorted(self.lines, key=lambda d: d.stamp)
         n_keep = int(0.8 * self.config.max_line_frames)
         t_cut = lines[len(lines) - n_keep - 1].stamp
@@ -631,6 +638,9 @@ def solve_two_stage(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, blo
     scales the offset spline cannot follow: 0.026 px of residual and 11 us of dt in a noise-free test, none
     with the true curve as reference). Stage 2: all images from there, with the joint-noise covariances and
     robust weights set again and held fixed (a solve sees a fixed noise model, as GTSAM factors do)."""
+    from eyesync.factors.line_curve import ReferenceCurve
+    from eyesync.service.dense_solver import levenberg_marquardt_dense
+
     system = block.system
     stride = max(1, int(np.ceil(system.images.n_images / coarse_images)))
     first = dataclasses.replace(system, images=system.images.subset(np.arange(0, system.images.n_images, stride)))

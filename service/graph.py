@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from eyesync.factors.board_factor import board_factor
+from eyesync.factors.board_views import BoardViews, FlangePoses
 from eyesync.factors.camera import Camera
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.initialisation import board_pose_in_base, board_pose_pnp, hand_eye_opencv
@@ -212,10 +212,19 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[
                 theta=spec.camera.theta, skew=spec.camera.skew, pixel_sigma=spec.pixel_sigma,
                 joint_sigma=spec.joint_sigma, dt0=dt0, c0=c0, X0=X_init, T_base_target0=T_bt_init,
                 robust=spec.robust, robust_k=spec.robust_k))
-    for i, (v, T0) in enumerate(zip(views, T_bf0)):
-        fk = flange_key(i)
-        values.insert(fk, gtsam.Pose3(T0))
-        graph.add(robot_pose_factor(spec.robot, v.q, spec.joint_sigma, fk, key_off, params))
-        graph.add(board_factor(v.corners, v.object_points, X_KEY, fk, TARGET_KEY, spec.pixel_sigma,
-                               spec.camera.theta, spec.camera.skew, key_theta, spec.robust, spec.robust_k))
+    keys = [flange_key(i) for i in range(len(views))]
+    for k, T0 in zip(keys, T_bf0):
+        values.insert(k, gtsam.Pose3(T0))
+    # The static views evaluated together (factors/board_views.py: numpy over every view at once, no numba
+    # kernel); a robot that is not a DH chain (URDF) keeps the per-view flange-pose factors.
+    corners = BoardViews([v.corners for v in views], [v.object_points for v in views], key_X=X_KEY,
+                         key_T_base_target=TARGET_KEY, flange_keys=keys, pixel_sigma=spec.pixel_sigma,
+                         theta=spec.camera.theta, skew=spec.camera.skew, key_theta=key_theta, robust=spec.robust,
+                         robust_k=spec.robust_k)
+    poses = (FlangePoses(spec.robot, np.array([v.q for v in views]), spec.joint_sigma, keys, key_off, params)
+             if isinstance(spec.robot, Robot) and views else None)
+    for i, v in enumerate(views):
+        graph.add(poses.factor(i) if poses is not None
+                  else robot_pose_factor(spec.robot, v.q, spec.joint_sigma, keys[i], key_off, params))
+        graph.add(corners.factor(i))
     return Problem(graph, values, prior_sigmas, len(views), params)
