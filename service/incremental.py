@@ -40,12 +40,12 @@ import numpy as np
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import half_window_for_step
 from eyesync.factors.gaussian import (GaussianPrior, NotPositiveDefinite, covariance, information_from_covariance,
-                                      scaled_cholesky, solve)
+                                      scaled_cholesky)
 from eyesync.factors.line_curve import ReferenceCurve
 from eyesync.service.estimate import hand_eye_covariance_flange
 from eyesync.service.graph import COEF_KEY
 from eyesync.service.line_problem import line_images_from, line_points_at
-from eyesync.service.line_system import LineState, LineSystem
+from eyesync.service.line_system import LineNormal, LineState, LineSystem
 from eyesync.service.line_variables import calibration_blocks, calibration_x0, curve_block
 
 log = logging.getLogger(__name__)
@@ -66,6 +66,31 @@ _MAX_NEW_COEFS = 200  # spline coefficients added between two batch solves (then
 # Frames folded into an anchor without line data (``LineAnchor.from_board``): linearized at dt = dz = da = 0,
 # good for the second or so until the first batch solve with lines; if that does not come, frames wait.
 _MAX_FRAMES_BEFORE_LINE_SOLVE = 250
+_FIRST, _NONE = np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)  # a fold's one frame kept, or none
+
+
+def _coefficient_band(A: np.ndarray, c: int) -> int:
+    """Half-bandwidth of the coefficient block ``A[c:, c:]`` (its entries exactly zero beyond it)."""
+    i, j = np.nonzero(A[c:, c:])
+    return int(np.max(np.abs(i - j))) if len(i) else 0
+
+
+def _frame_band(s: np.ndarray, image: np.ndarray, curve: ReferenceCurve) -> int:
+    """Half-bandwidth of the coefficients the images' points (arc lengths ``s``, image ``image``) couple.
+
+    Each point touches the 4 coefficients from ``floor(s / h)`` (``ReferenceCurve.basis``); an image's joint
+    noise couples all its points. One knot of margin: the evaluation refines the feet a little.
+    """
+    k = np.minimum(np.maximum(np.floor(s / curve.knot_spacing), 0), curve.n_coefficients - 4)
+    if image[0] == image[-1]:  # one image (the usual fold)
+        return int(k.max() - k.min()) + 4
+    lo, hi = np.full(image[-1] + 1, np.inf), np.full(image[-1] + 1, -np.inf)
+    np.minimum.at(lo, image, k)
+    np.maximum.at(hi, image, k)
+    ok = np.isfinite(lo)
+    return int(np.max(hi[ok] - lo[ok])) + 4
+
+
 def joints_after(step: float) -> int:
     """Joint samples the exposure fit needs after ``stamp + dt`` at a sampling ``step`` (s), plus one
     (``factors.exposure.smooth_joints``: +-20 ms of samples, at least 5)."""
@@ -204,8 +229,18 @@ class IncrementalLine:
         self.coefs = np.array(anchor.state.coefs, dtype=float)  # linearization point of the coefficients
         self.info = anchor.info.copy()  # prior information: the anchor's and the added coefficients' priors
         n = len(anchor.info)
-        self.H = np.zeros((n, n))
+        # The frames' information: the folds add to the blocks right of and below the diagonal's (views
+        # into this array, ``_sums``); the block left below is filled from its mirror when read (``H``).
+        self._H = np.zeros((n, n))
+        self._H_stale = False
         self.eta = np.zeros(n)
+        # One LineSystem and one LineState for the folds (set per fold; a dataclasses.replace of each was
+        # ~25 us of a ~270-us fold): the anchor's own are left as they are.
+        self._system = dataclasses.replace(anchor.system, images=None)
+        self._state = dataclasses.replace(anchor.state, coefs=self.coefs)
+        # Half-bandwidth of the coefficient block of info + H (``factors.kernels.arrow``): the anchor's, then
+        # the widest run of coefficients one folded frame touched.
+        self._band = _coefficient_band(self.info, anchor.n_cal)
         self.frames = 0
         self.added_coefs = 0
         self._s_last = np.zeros(0)  # foot arc lengths of the last frame's points (a search start for the next)
@@ -228,13 +263,30 @@ class IncrementalLine:
     def n_cal(self) -> int:
         return self.anchor.n_cal
 
+    @property
+    def H(self) -> np.ndarray:
+        """The frames' information (n, n), symmetric (the array itself: writes go into the running sums)."""
+        if self._H_stale:
+            c = self.n_cal
+            self._H[c:, :c] = self._H[:c, c:].T
+            self._H_stale = False
+        return self._H
+
+    def _sums(self) -> LineNormal:
+        """Views of the running sums that ``LineSystem.evaluate`` adds a fold's blocks to."""
+        c, H = self.n_cal, self._H
+        self._H_stale = True
+        return LineNormal(0.0, H[:c, :c], H[:c, c:], H[c:, c:], self.eta[:c], self.eta[c:])
+
     def fold(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold:
         """Linearize ``dets`` at the anchor and add them. ``joints`` must cover each ``stamp + dt``."""
         a = self.anchor
         st = a.state
         if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
             return FrameFold(len(dets))
-        system = dataclasses.replace(a.system, images=None, joints=joints)
+        system = self._system
+        system.joints, system.images = joints, None
+        system.refresh_noise()
         theta = st.theta if st.theta is not None else a.theta
         pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
         p2 = system.plane.to_2d(pts.p)
@@ -248,22 +300,20 @@ class IncrementalLine:
         # Points whose foot falls at an end of the reference are dropped (their residual would be
         # measured to the clipped end point); a frame left with too few points waits for a batch solve.
         inside = (s >= _END_MARGIN) & (s <= self.curve.length - _END_MARGIN)
-        counts = np.bincount(images.image[inside], minlength=images.n_images)
-        keep = np.flatnonzero(counts >= _MIN_POINTS)
+        if images.n_images == 1:  # one frame (the usual case live): no counts by image
+            keep = _FIRST if np.count_nonzero(inside) >= _MIN_POINTS else _NONE
+            sel = inside
+        else:
+            counts = np.bincount(images.image[inside], minlength=images.n_images)
+            keep = np.flatnonzero(counts >= _MIN_POINTS)
+            sel = inside & (counts >= _MIN_POINTS)[images.image]  # the points of the images kept (np.isin: ~40 us)
         if len(keep) == 0:
             return FrameFold(len(dets))
-        sel = inside & (counts >= _MIN_POINTS)[images.image]  # the points of the images kept (np.isin: ~40 us)
         system.images = images.points(sel, keep)
         system.seed_foot_points(s[sel])  # found above: the evaluation needs no KD-tree search
-        ln = system.evaluate(dataclasses.replace(st, coefs=self.coefs), jacobians=True,
-                             flange=tuple(x[keep] for x in pts.flange))
-        c = self.n_cal
-        self.H[:c, :c] += ln.H_cal
-        self.H[:c, c:] += ln.H_cal_w
-        self.H[c:, :c] += ln.H_cal_w.T
-        self.H[c:, c:] += ln.H_w
-        self.eta[:c] += ln.eta_cal
-        self.eta[c:] += ln.eta_w
+        self._band = max(self._band, _frame_band(s[sel], images.image[sel], self.curve))
+        flange = pts.flange if len(keep) == images.n_images else tuple(x[keep] for x in pts.flange)
+        system.evaluate(self._state, jacobians=True, flange=flange, into=self._sums())
         self.frames += len(keep)
         return FrameFold(len(dets), tuple(keep.tolist()))
 
@@ -356,10 +406,11 @@ class IncrementalLine:
     def _grow(self, curve, shift: int) -> None:
         """Re-index the normal equations for ``curve`` (old coefficient i is its i + shift), add the new ones' priors."""
         c, K0, K = self.n_cal, (self.curve.n_coefficients if self.curve is not None else 0), curve.n_coefficients
+        H0 = self.H
         old = np.concatenate([np.arange(c), c + shift + np.arange(K0)])
         n = c + K
         info, H, eta = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
-        info[np.ix_(old, old)], H[np.ix_(old, old)], eta[old] = self.info, self.H, self.eta
+        info[np.ix_(old, old)], H[np.ix_(old, old)], eta[old] = self.info, H0, self.eta
         w = np.zeros(K)
         w[shift:shift + K0] = self.coefs
         # The new coefficients start on the straight continuation of the old ones (a line is exact for the
@@ -382,7 +433,9 @@ class IncrementalLine:
                 D[j, r:r + 3] = [1.0, -2.0, 1.0]
             info[c:, c:] += D.T @ D / cfg.smoothness_sigma**2
             eta[c:] -= D.T @ (D @ w) / cfg.smoothness_sigma**2
-        self.info, self.H, self.eta, self.coefs, self.curve = info, H, eta, w, curve
+        self.info, self._H, self.eta, self.coefs, self.curve = info, H, eta, w, curve
+        self._band = max(self._band, 2 if rows else 0)  # the second differences' prior on added coefficients
+        self._state = dataclasses.replace(self.anchor.state, coefs=w)
         self._shift += shift
         if shift and len(self._s_last):
             self._s_last = self._s_last + shift * curve.knot_spacing
@@ -445,19 +498,29 @@ class IncrementalLine:
         """The Gauss-Newton step from the anchor (n,): the anchor is the batch optimum, its gradient zero."""
         if self.frames == 0:
             return np.zeros(len(self.eta))
-        return solve(self.info + self.H, self.eta, names=self.names)  # names: looked up on an error only
+        return self.step_and_covariance(1)[0]
 
     def covariance(self) -> np.ndarray:
         return covariance(self.info + self.H, pseudo=True)
 
     def step_and_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``step()`` and the covariance of the first ``k`` variables, from one Cholesky factorization.
+        """``step()`` and the covariance of the first ``k <= n_cal`` variables, from one factorization.
 
-        ``ScaledCholesky.leading_covariance``: k triangular solves instead of the whole inverse (these publish
-        every estimate, up to 250 a second). Raises ``NotPositiveDefinite`` naming the free unknowns.
+        The coefficients eliminated first by their band (``factors.kernels.arrow``: O(K) in the line's
+        coefficients, where a dense Cholesky was O(K^3) at every published estimate, up to 250 a second);
+        the dense scaled Cholesky where the band is wide or the system not positive definite (it raises
+        ``NotPositiveDefinite`` naming the free unknowns).
         """
         if self.frames == 0:
             return np.zeros(len(self.eta)), self.covariance()[:k, :k]
+        c = self.n_cal
+        K = len(self.eta) - c
+        if K > 0 and 2 * (self._band + 1) <= K and k <= c:
+            from eyesync.factors.kernels.arrow import arrow_step  # numba loads at the first estimate
+
+            ok, dx, cov = arrow_step(self.info, self._H, self.eta, c, self._band, k)
+            if ok:
+                return dx, cov
         f = scaled_cholesky(self.info + self.H, names=self.names, what="live line step")
         return f.solve(self.eta), f.leading_covariance(k)
 

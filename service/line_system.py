@@ -123,18 +123,21 @@ class LineSystem:
         """Recompute the joint-noise covariances at the next evaluation's state."""
         self._noise.clear()
 
-    def evaluate(self, st: LineState, jacobians: bool = True, flange: tuple | None = None) -> LineNormal:
+    def evaluate(self, st: LineState, jacobians: bool = True, flange: tuple | None = None,
+                 into: LineNormal | None = None) -> LineNormal:
         """Sum over all images of ``e^T Sigma^-1 e`` and, with ``jacobians``, ``H`` and ``eta = -J^T Sigma^-1 e``.
 
         ``flange``: the images' ``exposure_flange_poses`` at ``st`` when known (arrays over the images).
+        ``into``: blocks (and ``chi2``) to add to in place and return, instead of new ones (the live fold's
+        running sums: no (K, K) temporaries to add over, ~25 us a frame); ``H_cal`` is kept symmetric.
         """
         K = self.curve.n_coefficients
         n_cal = st.n_cal
         if (self.compiled and jacobians and self.images.n_images <= min(_FRAME_IMAGES, self.chunk_images)
                 and 0 not in self._noise and 0 in self._s_cache):
-            return self._evaluate_frames(st, flange)
-        out = LineNormal(0.0)
-        if jacobians:
+            return self._evaluate_frames(st, flange, into)
+        out = LineNormal(0.0) if into is None else into
+        if jacobians and into is None:
             out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
                              np.zeros(K))
         for a in range(0, self.images.n_images, self.chunk_images):
@@ -157,7 +160,7 @@ class LineSystem:
             self._accumulate(imgs, ev, self._noise[a][:3], out, jacobians, K)
         return out
 
-    def _evaluate_frames(self, st: LineState, flange: tuple | None) -> LineNormal:
+    def _evaluate_frames(self, st: LineState, flange: tuple | None, into: LineNormal | None = None) -> LineNormal:
         """``evaluate`` of one chunk at its first evaluation (a live fold: foot points seeded) as three kernel
         calls: ``factors.kernels.fold.frame_cameras`` (the cameras, adjoints and image starts), ``line_eval``
         and ``accumulate``, without the ~60 small numpy calls ``line_residuals`` and ``_accumulate`` make
@@ -192,8 +195,9 @@ class LineSystem:
         C, K = J_cal.shape[1], curve.n_coefficients
         if with_theta:
             J_cal[:, C - n_th] += e / st.theta[0]  # d rho / d fx
-        out = LineNormal(0.0, np.zeros((C, C)), np.zeros((C, K)), np.zeros((K, K)), np.zeros(C), np.zeros(K))
-        out.chi2 = normal.accumulate(rw / self.pixel_sigma**2, e, starts, J_cal, idx, J_coef, de_bf, J_q, w2,
+        out = into if into is not None else LineNormal(0.0, np.zeros((C, C)), np.zeros((C, K)), np.zeros((K, K)),
+                                                       np.zeros(C), np.zeros(K))
+        out.chi2 += normal.accumulate(rw / self.pixel_sigma**2, e, starts, J_cal, idx, J_coef, de_bf, J_q, w2,
                                      float(self.joint_sigma), True, out.H_cal, out.H_cal_w, out.H_w, out.eta_cal,
                                      out.eta_w)
         normal.symmetrize_lower(out.H_cal)

@@ -48,6 +48,25 @@ def three_quarters(two_lap_log) -> _Cut:
     return _Cut(cut, anchor_est.last_line_anchor, (full.joints.stamps, full.joints.positions), dets)
 
 
+
+def _assert_the_banded_step_is_the_dense_one(live: IncrementalLine, banded: bool = True) -> None:
+    """The published step and covariance (``factors.kernels.arrow``, by the band the folds tracked, when
+    ``banded``; else the dense path for a short curve) equal the dense scaled Cholesky of the same system,
+    and no folded entry lies outside that band."""
+    from eyesync.factors.gaussian import scaled_cholesky
+
+    c, K = live.n_cal, len(live.eta) - live.n_cal
+    A = live.info + live.H
+    i, j = np.nonzero(A[c:, c:])
+    assert np.max(np.abs(i - j)) <= live._band
+    assert (2 * (live._band + 1) <= K) == banded  # the path taken
+    dx, cov = live.step_and_covariance(9)
+    f = scaled_cholesky(A)
+    np.testing.assert_allclose(dx, f.solve(live.eta), rtol=1e-9, atol=1e-10 * np.abs(dx).max())
+    ref = f.leading_covariance(9)
+    np.testing.assert_allclose(cov, ref, rtol=1e-9, atol=1e-10 * np.abs(ref).max())
+
+
 def test_folded_frames_match_the_batch_solve_within_a_tenth_sigma(two_lap_log):
     lines = [i for i, (t, _, _) in enumerate(two_lap_log) if t == "camera/line"]
     cut = lines[int(len(lines) * 0.75)]
@@ -88,6 +107,7 @@ def test_frames_on_new_line_continue_the_reference_and_are_folded_at_once():
     used = [live.fold([parse(t, json.dumps(p).encode())], joints).used for t, _, p in log[cut:] if t == "camera/line"]
     assert sum(used) == len(used)  # every frame, none waits for a batch solve
     assert live.curve.length > 0.55 and live.added_coefs > 10
+    _assert_the_banded_step_is_the_dense_one(live)
     got, batch = live.estimate(first), full.solve()
     for name in ("time_offset", "scale_error", "rotation_error"):
         assert abs(got[name]["value"] - batch[name]["value"]) < 2.5 * batch[name]["sigma"], name
@@ -114,6 +134,7 @@ def test_frames_before_the_first_line_solve_fold_into_the_board_solution():
     used = [live.fold([parse(t, json.dumps(p).encode())], joints).used for t, _, p in log[lines[0]:end]
             if t == "camera/line"]
     assert sum(used) == 60 and live.curve is not None
+    _assert_the_banded_step_is_the_dense_one(live, banded=False)  # a curve of 9 coefficients
     got, batch = live.estimate(first), ref.solve()
     assert got["time_offset"]["value"] is None  # not determined yet: the batch solve reports it
     sigma = np.array(batch["hand_eye_sigma"]["trans"])
@@ -208,6 +229,8 @@ def test_folding_more_frames_than_one_chunk_at_once(three_quarters):
     np.testing.assert_allclose(dx, whole.step(), rtol=1e-9, atol=1e-15)
     full_cov = whole.covariance()[:9, :9]
     np.testing.assert_allclose(cov9, full_cov, rtol=1e-8, atol=1e-10 * np.abs(full_cov).max())
+    _assert_the_banded_step_is_the_dense_one(whole)
+    _assert_the_banded_step_is_the_dense_one(chunked)
 
 
 def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(three_quarters):

@@ -203,3 +203,46 @@ def test_image_outliers_kernel_equals_numpy(seed, n_img):
     np.testing.assert_array_equal(got, ref)
     judged = np.repeat(counts >= 6, counts)
     np.testing.assert_array_equal(got, hit & judged)
+
+
+def _banded_system(rng, c: int, K: int, b: int):
+    """A positive definite ``A`` over [cal (c), coefs (K)] whose coefficient block has half-bandwidth ``b``,
+    its rows scaled over six decades, split into two parts as the live fold holds it (info + H)."""
+    n = c + K
+    J = np.zeros((4 * n, n))
+    for r in range(4 * n):
+        i = rng.integers(0, K - b)
+        J[r, c + i:c + i + b + 1] = rng.normal(size=b + 1)
+        J[r, :c] = 0.3 * rng.normal(size=c)
+    scale = 10.0 ** rng.uniform(-3, 3, n)
+    A = (J.T @ J + 1e-3 * np.eye(n)) * np.outer(scale, scale)
+    info = 0.4 * A
+    return A, info, A - info, rng.normal(size=n) * scale
+
+
+@pytest.mark.parametrize("c,K,b", [(9, 53, 9), (12, 250, 8), (9, 12, 3)])
+def test_arrow_step_equals_the_dense_scaled_cholesky(c, K, b):
+    """The live estimate's banded step and calibration covariance against ``scaled_cholesky`` (the dense path)."""
+    from eyesync.factors.gaussian import scaled_cholesky
+    from eyesync.factors.kernels.arrow import arrow_step
+
+    A, info, H, eta = _banded_system(np.random.default_rng(K), c, K, b)
+    H[c:, :c] = 7.0  # the block below left is not maintained by the live fold: it must not be read
+    ok, x, cov = arrow_step(info, H, eta, c, b, 9)
+    f = scaled_cholesky(A)
+    assert ok
+    _close(x, f.solve(eta))
+    _close(cov, f.leading_covariance(9))
+
+
+def test_arrow_step_says_when_the_system_is_not_positive_definite():
+    from eyesync.factors.kernels.arrow import arrow_step
+
+    A, info, H, eta = _banded_system(np.random.default_rng(1), 9, 20, 3)
+    for i in (4, 15):  # a calibration unknown, then a coefficient, without information
+        bad = info.copy()
+        bad[i, :] = bad[:, i] = 0.0
+        H0 = H.copy()
+        H0[i, :] = H0[:, i] = 0.0
+        ok, _, _ = arrow_step(bad, H0, eta, 9, 3, 9)
+        assert not ok
