@@ -21,28 +21,33 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.board_factor import skew_rows
-from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.robot_pose_factor import _log_between
 from eyesync.factors.robust import sqrt_weights
 
 
-def corners_batch(R: np.ndarray, t: np.ndarray, view: np.ndarray, p_target: np.ndarray, uv: np.ndarray,
+def corners_batch(R: np.ndarray, t: np.ndarray, bounds: np.ndarray, p_target: np.ndarray, uv: np.ndarray,
                   theta: np.ndarray, skew: float, pixel_sigma: float, robust: str, robust_k: float,
-                  jacobians: bool):
+                  jacobians: bool, theta_jacobian: bool = True):
     """Weighted reprojection residuals of the corners of many images, each through its own pose.
+
+    ``factors.camera.project`` and ``board_residual``'s chain rule, written out over every corner at once
+    (as ``factors.kernels.board.board_points`` does per image): ``d e / d p_camera`` is ``a`` (2, 3) per
+    corner, and the derivative along ``xi = [w, v]`` is ``[(q x a) R, a R]`` with ``q = R p_target``.
 
     Parameters
     ----------
     R, t : ndarray, shape (V, 3, 3) and (V, 3)
         ``T_camera_target`` of each image.
-    view : ndarray of int, shape (N,)
-        The image of each corner.
+    bounds : ndarray of int, shape (V + 1,)
+        Image ``j``'s corners are rows ``bounds[j]:bounds[j + 1]`` of ``p_target`` and ``uv``.
     p_target, uv : ndarray, shape (N, 3) and (N, 2)
         Board coordinates (m) and detections (px) of the corners.
     theta, skew, pixel_sigma, robust, robust_k, jacobians
         As ``factors.board_factor.board_residual``.
+    theta_jacobian : bool
+        Also ``d e / d theta`` (with ``jacobians``; the intrinsics are a variable).
 
     Returns
     -------
@@ -52,23 +57,79 @@ def corners_batch(R: np.ndarray, t: np.ndarray, view: np.ndarray, p_target: np.n
         ``d e / d xi`` of each corner's ``T_camera_target`` (right perturbation ``[w, v]``).
     J_theta : ndarray, shape (2N, len(theta)), or None
     """
-    Rn = R[view]
-    p_cam = np.einsum("nij,nj->ni", Rn, p_target) + t[view]
+    views = [slice(bounds[j], bounds[j + 1]) for j in range(len(R))]
+    q = np.empty_like(p_target)  # R p_target per image
+    for j, c in enumerate(views):
+        q[c] = p_target[c] @ R[j].T
+    p_cam = q + np.repeat(t, np.diff(bounds), axis=0)
     # A point behind the camera has no projection: no weight rather than a wild residual (board_residual).
     front = p_cam[:, 2] > 1e-6
-    p_safe = np.where(front[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
-    pred, d_uv_d_p, d_uv_d_theta = project(theta, skew, p_safe, jacobians)
-    err = pred - uv
-    w = sqrt_weights(np.linalg.norm(err, axis=1) / pixel_sigma, robust, robust_k) * front
-    e = (err * w[:, None]).ravel()
+    X = np.where(front, p_cam[:, 0], 0.0)
+    Y = np.where(front, p_cam[:, 1], 0.0)
+    Z = np.where(front, p_cam[:, 2], 1.0)
+    fx, fy, cx, cy = theta[:4]
+    k1, k2, p1, p2 = theta[4:8]
+    k3 = theta[8] if len(theta) > 8 else 0.0
+    iz = 1.0 / Z
+    x, y = X * iz, Y * iz
+    r2 = x * x + y * y
+    g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xy = x * y
+    xd = g * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
+    yd = g * y + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
+    eu = fx * xd + skew * yd + cx - uv[:, 0]
+    ev = fy * yd + cy - uv[:, 1]
+    w = sqrt_weights(np.sqrt(eu * eu + ev * ev) / pixel_sigma, robust, robust_k) * front
+    n = len(uv)
+    e = np.empty(2 * n)
+    e[0::2], e[1::2] = eu * w, ev * w
     if not jacobians:
         return e, None, None
-    n = len(uv)
-    D = np.empty((n, 3, 6))
-    D[:, :, :3] = -Rn @ skew_rows(p_target)  # d(R (p + w x p))/dw = -R [p]x
-    D[:, :, 3:] = Rn
-    J_ct = (np.matmul(d_uv_d_p, D) * w[:, None, None]).reshape(2 * n, 6)
-    return e, J_ct, (d_uv_d_theta * w[:, None, None]).reshape(2 * n, -1)
+    dg = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d g / d r2
+    dxd_dx = g + 2.0 * x * x * dg + 2.0 * p1 * y + 6.0 * p2 * x
+    dxd_dy = 2.0 * x * y * dg + 2.0 * p1 * x + 2.0 * p2 * y
+    dyd_dx = dxd_dy
+    dyd_dy = g + 2.0 * y * y * dg + 6.0 * p1 * y + 2.0 * p2 * x
+    # d(u, v)/d(x, y) = [[fx, s], [0, fy]] @ d(xd, yd)/d(x, y); then d(x, y)/d p_camera, weighted
+    du_dx, du_dy = (fx * dxd_dx + skew * dyd_dx) * w, (fx * dxd_dy + skew * dyd_dy) * w
+    dv_dx, dv_dy = fy * dyd_dx * w, fy * dyd_dy * w
+    a = np.empty((n, 2, 3))
+    a[:, 0, 0], a[:, 0, 1], a[:, 0, 2] = du_dx * iz, du_dy * iz, -(du_dx * x + du_dy * y) * iz
+    a[:, 1, 0], a[:, 1, 1], a[:, 1, 2] = dv_dx * iz, dv_dy * iz, -(dv_dx * x + dv_dy * y) * iz
+    # d p_camera / d w = -R [p]x = -[q]x R, so a (-[q]x R) = (q x a)^T R; d p_camera / d v = R
+    qa = np.empty((n, 2, 6))
+    qx, qy, qz = q[:, 0, None], q[:, 1, None], q[:, 2, None]
+    a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+    qa[:, :, 0], qa[:, :, 1], qa[:, :, 2] = qy * a2 - qz * a1, qz * a0 - qx * a2, qx * a1 - qy * a0
+    qa[:, :, 3:] = a
+    qa = qa.reshape(2 * n, 6)
+    J = np.empty((2 * n, 6))
+    for j, c in enumerate(views):
+        r = slice(2 * c.start, 2 * c.stop)
+        J[r, :3] = qa[r, :3] @ R[j]
+        J[r, 3:] = qa[r, 3:] @ R[j]
+    J_theta = None
+    if theta_jacobian:
+        J_theta = np.zeros((n, 2, len(theta)))
+        J_theta[:, 0, 0], J_theta[:, 1, 1] = xd * w, yd * w
+        J_theta[:, 0, 2], J_theta[:, 1, 3] = w, w
+        # d(xd, yd)/d(k1, k2, p1, p2, k3)
+        dxd = [x * r2, x * r2 * r2, 2.0 * xy, r2 + 2.0 * x * x] + ([x * r2**3] if len(theta) > 8 else [])
+        dyd = [y * r2, y * r2 * r2, r2 + 2.0 * y * y, 2.0 * xy] + ([y * r2**3] if len(theta) > 8 else [])
+        for j, (ddx, ddy) in enumerate(zip(dxd, dyd)):
+            J_theta[:, 0, 4 + j] = (fx * ddx + skew * ddy) * w
+            J_theta[:, 1, 4 + j] = fy * ddy * w
+        J_theta = J_theta.reshape(2 * n, -1)
+    return e, J, J_theta
+
+
+def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """GTSAM's ``Pose3.AdjointMap`` (6, 6) per pose, ``[w, v]`` order: ``[[R, 0], [[t]x R, R]]``; R (V, 3, 3), t (V, 3)."""
+    A = np.zeros((len(R), 6, 6))
+    A[:, :3, :3] = R
+    A[:, 3:, 3:] = R
+    A[:, 3:, :3] = skew_rows(t) @ R
+    return A
 
 
 class BoardViews:
@@ -84,18 +145,16 @@ class BoardViews:
         if robust not in ("none", "huber", "cauchy"):
             raise EyesyncError(f"robust kind must be one of ('none', 'huber', 'cauchy'), got {robust!r}")
         sizes = [len(u) for u in uv]
-        self.rows = np.concatenate([[0], np.cumsum(sizes)]) * 2  # view i's residual rows: rows[i]:rows[i + 1]
-        self.view = np.repeat(np.arange(len(uv)), sizes)
+        self.bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(int)  # view i's corners: bounds[i]:bounds[i + 1]
+        self.rows = 2 * self.bounds  # and its residual rows
         self.uv = np.concatenate([np.asarray(u, dtype=float).reshape(-1, 2) for u in uv]) if uv else np.zeros((0, 2))
         self.p_target = (np.concatenate([np.asarray(p, dtype=float).reshape(-1, 3) for p in p_target]) if uv
                          else np.zeros((0, 3)))
         self.key_X, self.key_T_base_target, self.flange_keys = key_X, key_T_base_target, list(flange_keys)
         self.pixel_sigma, self.theta, self.skew = float(pixel_sigma), np.array(theta, dtype=float), float(skew)
         self.key_theta, self.robust, self.robust_k = key_theta, robust, float(robust_k)
-        self._M = None  # (V, 4, 4): each view's T_camera_target the batch below was computed at
-        self._theta_at = None
-        self._jacobians = False
-        self._e = self._J = self._J_theta = None
+        self._at = None  # (X, T_base_target, [T_base_flange], theta bytes, jacobians) the rows below are at
+        self._e = self._H = None  # per view: residual (2N_i,), Jacobian blocks in the keys' order
 
     def factor(self, i: int) -> gtsam.CustomFactor:
         """The factor of view ``i``: keys ``X``, its ``T_base_flange``, ``T_base_target`` (, ``theta``)."""
@@ -106,32 +165,43 @@ class BoardViews:
 
     def _evaluate(self, values: gtsam.Values, X: gtsam.Pose3, T_bt: gtsam.Pose3, theta: np.ndarray,
                   jacobians: bool) -> None:
-        M = np.array([values.atPose3(k).compose(X).between(T_bt).matrix() for k in self.flange_keys])
-        self._e, self._J, self._J_theta = corners_batch(
-            M[:, :3, :3], M[:, :3, 3], self.view, self.p_target, self.uv, theta, self.skew, self.pixel_sigma,
-            self.robust, self.robust_k, jacobians)
-        self._M, self._theta_at, self._jacobians = M, theta.copy(), jacobians
+        """Every view at ``values``: residuals and, with ``jacobians``, each factor's Jacobian blocks."""
+        T_bf = [values.atPose3(k) for k in self.flange_keys]
+        M = np.array([T.compose(X).between(T_bt).matrix() for T in T_bf])  # T_camera_target per view
+        R, t = M[:, :3, :3], M[:, :3, 3]
+        e, J_ct, J_theta = corners_batch(R, t, self.bounds, self.p_target, self.uv, theta, self.skew,
+                                         self.pixel_sigma, self.robust, self.robust_k, jacobians,
+                                         self.key_theta is not None)
+        rows = [slice(self.rows[j], self.rows[j + 1]) for j in range(len(T_bf))]
+        self._e = [e[r] for r in rows]
+        self._H = None
+        if jacobians:
+            # GTSAM's chain rule, its Jacobians written out: T_camera_target = between(compose(T_bf, X), T_bt),
+            # d/d T_base_camera = -Ad(T_camera_target^-1), d T_base_camera / d T_bf = Ad(X^-1); identity for
+            # X and T_base_target.
+            Rt = np.swapaxes(R, 1, 2)
+            H_ct_bc = -adjoint(Rt, -np.einsum("vij,vj->vi", Rt, t))
+            X_inv = X.inverse().matrix()
+            H_bc_bf = adjoint(X_inv[None, :3, :3], X_inv[None, :3, 3])[0]
+            self._H = []
+            for j, r in enumerate(rows):
+                J_X = J_ct[r] @ H_ct_bc[j]
+                self._H.append([J_X, J_X @ H_bc_bf, J_ct[r]] + ([J_theta[r]] if J_theta is not None else []))
+        self._at = (X, T_bt, T_bf, theta.tobytes(), jacobians)
 
     def _error(self, i, keys, this, values, H):
         X, T_bf, T_bt = values.atPose3(keys[0]), values.atPose3(keys[1]), values.atPose3(keys[2])
         theta = values.atVector(keys[3]) if len(keys) > 3 else self.theta
-        jac = H is not None
-        H_bc_bf, H_bc_X = np.empty((6, 6), order="F"), np.empty((6, 6), order="F")
-        H_ct_bc, H_ct_bt = np.empty((6, 6), order="F"), np.empty((6, 6), order="F")
-        T_ct = T_bf.compose(X, H_bc_bf, H_bc_X).between(T_bt, H_ct_bc, H_ct_bt)
-        if not (self._M is not None and (self._jacobians or not jac) and np.array_equal(self._M[i], T_ct.matrix())
-                and np.array_equal(self._theta_at, theta)):
-            self._evaluate(values, X, T_bt, theta, jac)
-        rows = slice(self.rows[i], self.rows[i + 1])
-        if jac:
-            J_ct = self._J[rows]
-            J_X = J_ct @ H_ct_bc  # compose's and between's Jacobians w.r.t. X and T_base_target: identity
-            H[0] = np.asfortranarray(J_X)
-            H[1] = np.asfortranarray(J_X @ H_bc_bf)
-            H[2] = np.asfortranarray(J_ct)
-            if len(keys) > 3:
-                H[3] = np.asfortranarray(self._J_theta[rows])
-        return self._e[rows].copy()
+        at = self._at
+        # the rows of the last evaluation are this factor's when its own inputs are those it was computed at
+        if at is None or (H is not None and not at[4]) or not (
+                T_bf.equals(at[2][i], 0.0) and X.equals(at[0], 0.0) and T_bt.equals(at[1], 0.0)
+                and theta.tobytes() == at[3]):
+            self._evaluate(values, X, T_bt, theta, H is not None)
+        if H is not None:
+            for k, block in enumerate(self._H[i]):
+                H[k] = np.asfortranarray(block)
+        return self._e[i].copy()
 
 
 class FlangePoses:
@@ -153,7 +223,7 @@ class FlangePoses:
         # J Sigma_q J^T in the flange tangent space, with a 1e-18 floor for PD-ness (pose_covariance)
         self.covariance = joint_sigma**2 * (J_q @ np.swapaxes(J_q, 1, 2)) + 1e-18 * np.eye(6)
         self.T_fixed = [gtsam.Pose3(T) for T in T0]  # FK at the Setup's robot: the factors without corrections
-        self._c = None  # corrections the batch below was computed at
+        self._c = None  # bytes of the corrections the batch below was computed at
         self._jacobians = False
         self._T = self._J = None
 
@@ -171,7 +241,7 @@ class FlangePoses:
             self._J = J[:, :, self.idx]
         else:
             self._T, self._J = self.robot.fk_batch(self.q, delta), None
-        self._c, self._jacobians = c.copy(), jacobians
+        self._c, self._jacobians = c.tobytes(), jacobians
 
     def _error(self, i, keys, this, values, H):
         T_bf = values.atPose3(keys[0])
@@ -183,7 +253,7 @@ class FlangePoses:
             H[0] = np.asfortranarray(H_log @ H_bf)
             return e
         c = values.atVector(keys[1])
-        if not (self._c is not None and (self._jacobians or H is None) and np.array_equal(self._c, c)):
+        if not (self._c is not None and (self._jacobians or H is None) and c.tobytes() == self._c):
             self._evaluate(c, H is not None)
         if H is None:
             return gtsam.Pose3.Logmap(gtsam.Pose3(self._T[i]).between(T_bf))

@@ -152,11 +152,39 @@ def initial_hand_eye(spec: ProblemSpec, views: list[BoardView], T_camera_target:
     raise EyesyncError(f"cannot initialise the hand-eye from {len(views)} view(s) without a hand_eye_prior")
 
 
+@dataclass(frozen=True, eq=False)
+class BoardStart:
+    """Initial values of a board problem: the same for every kinematic model of one set of views.
+
+    ``X0`` (4, 4) ``T_flange_camera`` (OpenCV's hand-eye, else the Setup's prior); ``T_base_flange0`` a (4, 4)
+    FK per view (static views first, then moving ones); ``T_base_target0`` (4, 4), or ``None`` without views.
+    """
+
+    X0: np.ndarray
+    T_base_flange0: list
+    T_base_target0: np.ndarray | None
+
+
+def board_start(spec: ProblemSpec, views: list[BoardView], moving: list[MovingView] = ()) -> BoardStart:
+    """PnP of every view, OpenCV's hand-eye and FK: what ``build_board_problem`` starts from.
+
+    Model selection builds five problems of one set of views (service/kinematic_model.py): computed once,
+    the PnPs and the hand-eye (~40 ms for 20 views) are not repeated.
+    """
+    all_views = list(views) + list(moving)
+    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in all_views]
+    X0 = initial_hand_eye(spec, all_views, T_ct)
+    T_bf0 = [spec.robot.fk(v.q) for v in all_views]
+    return BoardStart(X0, T_bf0, board_pose_in_base(T_bf0, X0, T_ct) if all_views else None)
+
+
 def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[MovingView] = (),
-                        joints: tuple[np.ndarray, np.ndarray] | None = None, dt0: float = 0.0) -> Problem:
+                        joints: tuple[np.ndarray, np.ndarray] | None = None, dt0: float = 0.0, *,
+                        start: BoardStart | None = None) -> Problem:
     """Graph and initial values of the board calibration (no solve).
 
-    ``moving`` views need the sorted joint states ``joints`` (stamps (K,), positions (K, 6)).
+    ``moving`` views need the sorted joint states ``joints`` (stamps (K,), positions (K, 6)). ``start``:
+    ``board_start`` of these views with this spec's camera, robot and hand-eye prior (computed when absent).
     """
     all_views = list(views) + list(moving)
     if not all_views and spec.hand_eye_prior is None:
@@ -165,12 +193,11 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[
     values = gtsam.Values()
     prior_sigmas: dict[int, np.ndarray] = {}
 
-    T_ct = [board_pose_pnp(spec.camera, v.corners, v.object_points) for v in all_views]
-    X0 = initial_hand_eye(spec, all_views, T_ct)
-    T_bf0 = [spec.robot.fk(v.q) for v in all_views]
+    start = start or board_start(spec, views, moving)
+    X0, T_bf0 = start.X0, start.T_base_flange0
     values.insert(X_KEY, gtsam.Pose3(X0))
     if all_views:
-        values.insert(TARGET_KEY, gtsam.Pose3(board_pose_in_base(T_bf0, X0, T_ct)))
+        values.insert(TARGET_KEY, gtsam.Pose3(start.T_base_target0))
 
     # Hand-eye prior: the Setup's, or a weak one so that a degenerate view set stays solvable
     # and shows up as "undetermined" (posterior ~ prior) instead of as a singular system.

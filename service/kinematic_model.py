@@ -25,8 +25,8 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.identifiability import Identifiability, data_information, identifiable_subset
-from eyesync.service.graph import (OFFSETS_KEY, BoardView, MovingView, Problem, ProblemSpec, build_board_problem,
-                           candidate_params, correction_prior_sigmas, kinematic_params)
+from eyesync.service.graph import (OFFSETS_KEY, BoardStart, BoardView, MovingView, Problem, ProblemSpec, board_start,
+                           build_board_problem, candidate_params, correction_prior_sigmas, kinematic_params)
 from eyesync.service.solver import DenseMarginals, SolveInfo, levenberg_marquardt, marginals
 
 log = logging.getLogger(__name__)
@@ -60,13 +60,14 @@ def log_evidence(fit: BoardFit) -> float:
 
 
 def _solve(spec: ProblemSpec, views, moving, joints, warm: gtsam.Values | None,
-           max_iterations: int = 100, corrections: np.ndarray | None = None) -> BoardFit:
+           max_iterations: int = 100, corrections: np.ndarray | None = None, *,
+           start: BoardStart | None = None) -> BoardFit:
     """LM from ``warm`` (and the kinematic ``corrections`` of ``spec.params``, when given).
 
     Relative tolerance 1e-6 of the error: a further decrease of 0.1 % of a chi-square of ~2600 moves no
     estimate by more than ~1e-5 of its sigma (20 views), and it halved the iterations of the "fixed" fit.
     """
-    problem = build_board_problem(spec, views, moving, joints)
+    problem = build_board_problem(spec, views, moving, joints, start=start)
     if warm is not None:
         copy_values(problem.values, warm)
     if corrections is not None:
@@ -90,15 +91,18 @@ def copy_values(dst: gtsam.Values, src: gtsam.Values) -> None:
             dst.update(key, src.atVector(key))
 
 
-def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_information: float) -> BoardFit:
-    """One kinematic model: every candidate under its prior, then the identifiable set alone."""
+def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_information: float,
+               start: BoardStart | None = None) -> BoardFit:
+    """One kinematic model: every candidate under its prior, then the identifiable set alone.
+
+    ``start``: ``graph.board_start`` of these views, shared by every problem built for them."""
     spec = dataclasses.replace(spec, kinematics=mode, params=None)
     cand = kinematic_params(spec)
     # With every candidate free, LM crawls along the directions only the priors hold (57 iterations, 2.3 s
     # for 20 views and 24 DH parameters): a few steps near the optimum give the covariance the choice needs,
     # and the identifiable set alone is then solved to convergence.
     fit = _solve(dataclasses.replace(spec, params=cand), views, moving, joints, warm,
-                 max_iterations=CANDIDATE_ITERATIONS if cand else 100)
+                 max_iterations=CANDIDATE_ITERATIONS if cand else 100, start=start)
     if not cand:
         fit.model = {"kind": "fixed", "fitted": [], "gauge": {}}
         return fit
@@ -115,7 +119,8 @@ def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_in
         # From the all-candidates fit's corrections of the chosen set: restarted at zero, the solve began
         # at an error of 1e8 (offsets: 13 LM steps, 3 from there).
         c0 = fit.values.atVector(OFFSETS_KEY)[list(ident.selected)] if chosen else None
-        fit = _solve(dataclasses.replace(spec, params=chosen), views, moving, joints, fit.values, corrections=c0)
+        fit = _solve(dataclasses.replace(spec, params=chosen), views, moving, joints, fit.values, corrections=c0,
+                     start=start)
     fit.model = {"kind": mode if chosen else "fixed", "fitted": [names[i] for i in chosen], "gauge": gauge}
     fit.names = ident.names
     return fit
@@ -135,10 +140,11 @@ def fit_board(spec: ProblemSpec, views: list[BoardView], moving: list[MovingView
         fit.model["criterion"] = ("no board views: nothing to fit" if not solvable
                                   else f"asked for (kinematics = {spec.kinematics!r})")
         return fit
-    fits = {"fixed": _fit_model(spec, "fixed", views, moving, joints, None, min_information)}
+    start = board_start(spec, views, moving)  # the five problems below start alike
+    fits = {"fixed": _fit_model(spec, "fixed", views, moving, joints, None, min_information, start)}
     warm = fits["fixed"].values
     for mode in ("offsets", "dh"):
-        fits[mode] = _fit_model(spec, mode, views, moving, joints, warm, min_information)
+        fits[mode] = _fit_model(spec, mode, views, moving, joints, warm, min_information, start)
     evidence = {mode: log_evidence(f) for mode, f in fits.items()}
     best = max(evidence, key=evidence.get)
     # Nested models that ended up with the same fitted set are the same model: keep the simplest.

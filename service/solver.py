@@ -1,4 +1,4 @@
-"""Batch nonlinear least squares over a GTSAM graph: GTSAM's Levenberg-Marquardt, marginals by dense QR.
+"""Batch nonlinear least squares over a GTSAM graph: GTSAM's Levenberg-Marquardt, marginals by QR.
 
 ``levenberg_marquardt`` runs ``gtsam.LevenbergMarquardtOptimizer`` with multifrontal QR and Marquardt's
 diagonal damping. GTSAM's own optimizers copy the whole ``Values`` on every call of a Python factor
@@ -38,11 +38,12 @@ def key_dims(values: gtsam.Values) -> dict[int, int]:
 
 
 class DenseMarginals:
-    """Marginal covariances by dense QR of the whole Jacobian: ``C = (R^T R)^-1`` (``factors/gaussian.py``).
+    """Marginal covariances by QR of the whole Jacobian: ``C = (R^T R)^-1`` (``factors/gaussian.py``).
 
     ``gtsam.Marginals`` and ``GaussianBayesTree.marginalCovariance`` use Cholesky
     and fail on the near-exact flange poses (``levenberg_marquardt``). Board
-    problems have at most a few hundred unknowns, so dense is exact and cheap.
+    problems have at most a few hundred unknowns, so a dense ``R`` and its inverse are exact and cheap
+    (``R`` itself by GTSAM's sequential QR elimination: ``_sqrt_information``).
     """
 
     def __init__(self, lin: gtsam.GaussianFactorGraph, dims: dict[int, int]):
@@ -50,7 +51,7 @@ class DenseMarginals:
         ordering = gtsam.Ordering()
         for k in keys:
             ordering.push_back(k)
-        R = sqrt_information(lin.jacobian(ordering)[0])
+        R = _sqrt_information(lin, ordering, sum(dims.values()))
         # log det of the information R^T R: the Laplace evidence of a model needs it (service/kinematic_model.py).
         self.log_det_information = log_det_from_sqrt(R)
         self._R = R
@@ -75,6 +76,23 @@ class DenseMarginals:
         """Information of ``keys`` (in that order), the other unknowns marginalized: from the square root
         ``R`` by QR with their columns last (never the inverse of their covariance block)."""
         return marginal_information_from_sqrt(self._R, self._index(keys))
+
+
+def _sqrt_information(lin: gtsam.GaussianFactorGraph, ordering: gtsam.Ordering, n: int) -> np.ndarray:
+    """``R`` (n, n), upper triangular in ``ordering``, with ``R^T R = A^T A`` of the whitened Jacobian ``A``.
+
+    By GTSAM's sequential QR elimination (Householder per variable, no Cholesky): the keys sort the flange
+    poses first, each touched by its own view's rows only, so this is the sparse QR of ``A``, ~1 ms where
+    the dense QR of ``A`` (2000 x 150 for 20 views) took ~9 ms; covariances agree to ~1e-12 of the sigmas.
+    A system the elimination cannot give a square ``R`` for falls back to the dense QR.
+    """
+    try:
+        R = lin.eliminateSequential(ordering, gtsam.EliminateQR).matrix()[0]
+        if R.shape == (n, n):
+            return R
+    except RuntimeError:
+        pass
+    return sqrt_information(lin.jacobian(ordering)[0])
 
 
 def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> DenseMarginals:
