@@ -627,8 +627,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
             # compiled kernels): at 5x a log's board phase (~1.5 s) is over by then, and its first line frames
             # had waited 1-3 s for a first answer. The figures here are of a ready service: wait for it.
             t_ready = time.time()
-            while time.time() - t_ready < 60.0 and not (_query_json(session, status_key, 5.0) or {}).get(
-                    "batch_solver_ready", True):
+            while time.time() - t_ready < 60.0 and not _ready(_query_json(session, status_key, 5.0) or {}):
                 time.sleep(0.05)
             out["service_ready_s"] = out["service_start_s"] + time.time() - t_ready
             publisher = Publisher(args, log_path, service.endpoint, speed, workdir / "publisher.json", sim_seconds,
@@ -729,6 +728,11 @@ def _dropped(d: dict) -> str:
     by = {t: n for t, n in d["not_received_by_topic"].items() if n}
     more = f" (not received: {by}, {d['in_queue_at_end']} still queued)" if by else ""
     return f"{d['total']}{more}"
+
+
+def _ready(status: dict) -> bool:
+    """The batch child's kernels and the service's own loaded (a status without these fields: ready)."""
+    return status.get("batch_solver_ready", True) and status.get("kernels_loaded", True)
 
 
 def _mb(v) -> str:

@@ -26,6 +26,8 @@ gives the last Estimate (equal to ``eyesync solve`` of the logs), the log is clo
 from __future__ import annotations
 
 import dataclasses
+import gc
+import importlib
 import json
 import logging
 import os
@@ -66,6 +68,10 @@ _MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when 
 # A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
 # for about _ADOPT_BUDGET_S per worker pass.
 _ADOPT_BUDGET_S = 0.004
+# What the live path imports where it is used (so a board log's `eyesync solve` goes without): imported at the
+# start, not inside the first publish (scipy.spatial.transform for the Foxglove frame: a 0.1-0.18 s publish)
+# or the first frame that starts a reference (the KD-tree).
+_LIVE_MODULES = ("scipy.spatial", "scipy.spatial.transform")
 _IDLE_S = 0.005  # s the worker sleeps at most on its queue (a camera message wakes it at once)
 _POLL_MIN_S = 0.0005  # s it sleeps at least while a frame waits for its joint states
 _JOINT_BATCH = 64  # joint states taken from Zenoh's channel and checked together
@@ -191,6 +197,7 @@ class EyesyncService:
         self._replayed = 0
         self._logs_set_aside = 0  # old logs unreadable at start (renamed *.corrupt)
         self._frame_update_s = _Recent(20_000)
+        self._kernels_loaded = threading.Event()  # this process's compiled kernels (status.kernels_loaded)
         # The same folds' CPU time in this thread: what the wall time has beyond it is the machine's (the
         # worker descheduled, or waiting for the GIL), not the fold's cost.
         self._frame_update_cpu_s = _Recent(20_000)
@@ -250,8 +257,11 @@ class EyesyncService:
         # The compiled kernels' cached code loads beside the start (~1 s of CPU once a process): inside the
         # first live update it made that update 1.1 s. What the imports made is frozen first (it can take the
         # kernel thread seconds to get its share of the GIL once messages flow).
+        for name in _LIVE_MODULES:
+            importlib.import_module(name)
         freeze_heap()
-        threading.Thread(target=_load_kernels_and_freeze, name="eyesync-kernels", daemon=True).start()
+        threading.Thread(target=_load_kernels_and_freeze, args=(self._kernels_loaded,), name="eyesync-kernels",
+                         daemon=True).start()
         # The session first: a second service of this robot is refused before it touches the log folder.
         self._session = open_session(self.cfg.zenoh)
         if not self.cfg.allow_second:
@@ -985,6 +995,8 @@ class EyesyncService:
                 "batch_solver_pid": self._relin.pid if self._relin else None,
                 # its imports and compiled kernels loaded (~1.6 s after a start): before, solves wait for it
                 "batch_solver_ready": bool(self._relin and self._relin.ready),
+                # this process's compiled kernels loaded (a thread beside the worker, ~1.3 s after a start)
+                "kernels_loaded": self._kernels_loaded.is_set(),
                 "batch_restarts": self._relin.restarts if self._relin else 0,
                 "children_lost": self.lost,
                 "worker_cpu_s": _thread_cpu_s(self._worker.native_id if self._worker else None),
@@ -1070,10 +1082,15 @@ class _Recent:
         return self._x if self._full else self._x[:self._i]
 
 
-def _load_kernels_and_freeze() -> None:
-    """``load_cached``, then ``freeze_heap`` of what numba made loading them."""
+def _load_kernels_and_freeze(done: threading.Event) -> None:
+    """``load_cached``, then ``gc.freeze()`` of what numba made loading them (~80k objects).
+
+    Not ``freeze_heap``'s full collection first: run here, beside the worker, it held the GIL ~40 ms (a quiet
+    machine) to free ~10 objects; frozen, those stay (a few hundred bytes, once).
+    """
     load_cached()
-    freeze_heap()
+    gc.freeze()
+    done.set()
 
 
 def _dumps(obj: dict) -> bytes:

@@ -28,10 +28,11 @@ def test_a_running_service_reports_its_worker_passes_and_its_batch_solver_ready(
         w = service.status()["worker"]
         wall = time.monotonic() - t0
         deadline = time.monotonic() + 30
-        while not service.status()["batch_solver_ready"] and time.monotonic() < deadline:
-            time.sleep(0.05)  # its imports and compiled kernels (~1.6 s)
-        ready = service.status()["batch_solver_ready"]
+        while not (service.status()["batch_solver_ready"] and service.status()["kernels_loaded"]) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)  # its imports and compiled kernels (~1.6 s), and the service's own
+        ready = service.status()["batch_solver_ready"] and service.status()["kernels_loaded"]
     assert w["passes"] > first["passes"] > 0  # the loop runs (it sleeps on its queue 1 ms at a time)
     assert 0 < sum(w["busy_s"].values()) <= wall
     assert set(w["busy_s"]) == set(WorkerTime.PHASES)
-    assert ready  # its first word came (status.batch_solver_ready)
+    assert ready  # its first word came (status.batch_solver_ready), and the kernels here are loaded
