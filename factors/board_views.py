@@ -227,10 +227,17 @@ class FlangePoses:
         self._jacobians = False
         self._T = self._J = None
 
-    def factor(self, i: int) -> gtsam.CustomFactor:
-        """The factor of view ``i``: keys its ``T_base_flange`` (, the corrections)."""
-        keys = [self.flange_keys[i]] + ([self.key_corrections] if self.key_corrections is not None else [])
+    def factor(self, i: int) -> gtsam.NonlinearFactor:
+        """The factor of view ``i``: keys its ``T_base_flange`` (, the corrections).
+
+        Without corrections FK is a constant and the residual ``Log(FK^-1 T_base_flange)`` is GTSAM's own
+        ``PriorFactorPose3`` on ``FK`` (Pose3's chart is Exp/Log): a C++ factor, ~3 us a linearization where
+        the Python one took ~25 us; the same numbers to ~1e-14.
+        """
         noise = gtsam.noiseModel.Gaussian.Covariance(self.covariance[i])
+        if self.key_corrections is None:
+            return gtsam.PriorFactorPose3(self.flange_keys[i], self.T_fixed[i], noise)
+        keys = [self.flange_keys[i], self.key_corrections]
         return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), partial(self._error, i, keys))
 
     def _evaluate(self, c: np.ndarray, jacobians: bool) -> None:
@@ -245,13 +252,6 @@ class FlangePoses:
 
     def _error(self, i, keys, this, values, H):
         T_bf = values.atPose3(keys[0])
-        if len(keys) == 1:  # no corrections: FK(q) is a constant of the factor
-            if H is None:
-                return gtsam.Pose3.Logmap(self.T_fixed[i].between(T_bf))
-            H_fk, H_bf, H_log = (np.empty((6, 6), order="F") for _ in range(3))
-            e = gtsam.Pose3.Logmap(self.T_fixed[i].between(T_bf, H_fk, H_bf), H_log)
-            H[0] = np.asfortranarray(H_log @ H_bf)
-            return e
         c = values.atVector(keys[1])
         if not (self._c is not None and (self._jacobians or H is None) and c.tobytes() == self._c):
             self._evaluate(c, H is not None)
