@@ -866,10 +866,14 @@ class EyesyncService:
         self._continue_adoption(np.inf if final else _ADOPT_BUDGET_S)
 
     def _continue_adoption(self, budget_s: float) -> None:
-        """Refold frames into the batch answer being taken for about ``budget_s``; switch to it when done."""
+        """Refold frames into the batch answer being taken for about ``budget_s``, or until a waiting frame's
+        joint states are due (``_idle_timeout``: new frames before old ones; at least one chunk a pass); switch
+        to it when done."""
         a = self._ledger.adoption
         if a is None:
             return
+        if np.isfinite(budget_s):
+            budget_s = min(budget_s, self._idle_timeout())
         taking, t0 = a.payload, time.perf_counter()
         while a.redo and taking.live is not None:
             chunk = self._ledger.next_refold(REFOLD_CHUNK)
