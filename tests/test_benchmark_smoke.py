@@ -117,6 +117,7 @@ def test_live_fold_benchmark_folds_every_frame(tmp_path):
         assert r["folded"] == r["frames"] > 50, name
         assert 0 < r["fold_ms"]["p50"] <= r["fold_ms"]["p99"] <= r["fold_ms"]["max"], name
     assert out["results"]["new line (from the board solution)"]["frames_that_continued_the_reference"] > 3
+    assert "known line, 4 ms asleep before each" in out["results"]  # the service's case (--gap-ms)
 
 
 def test_a_written_result_names_no_machine_folder(tmp_path):
