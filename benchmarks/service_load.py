@@ -686,6 +686,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "service_publish_s": status.get("publish_s"), "service_batch_solve_s": status.get("batch_solve_s"),
         "service_batch_adopt_s": status.get("batch_adopt_s"),
         "service_worker": status.get("worker"),  # the worker's seconds by phase, its long passes
+        "service_live_divergence": status.get("live_divergence"),  # the further passes the worker took
         "latency_s": percentiles(lat), "lines_never_in_an_estimate": never,
         # Each detection: [put - publisher start, latency] in s (NaN: never in an estimate), to see when it was slow.
         "latency_by_put": [[round(float(t - pub["t_start"]), 4), round(float(x), 5)]
@@ -826,6 +827,11 @@ def report(result: dict) -> str:
             lines.append(f"{speed} worker: {w['passes']} passes, busy s: {busy}; passes over 5 / 10 / 20 ms: "
                          f"{' / '.join(str(n) for n in w['passes_over_ms'].values())} "
                          f"(over 5 ms, by the phase that took most: {w['passes_over_5_ms_by_phase']})")
+        div = r.get("service_live_divergence")
+        if div:
+            lines.append(f"{speed} live estimate: further Gauss-Newton passes {div.get('live_relinearizations')}, "
+                         f"batch solves started early / late {div.get('early_relinearizations')} / "
+                         f"{div.get('late_relinearizations')}, largest divergence {div.get('max_sigma', 0):.2f} sigma")
         cpu = r.get("update_cpu_s")
         if cpu:  # the wall time beyond it is the machine's: the worker descheduled or waiting for the GIL
             lines.append(f"{speed} per-frame update, CPU time of the worker thread p50 / p99 / max (ms): "
