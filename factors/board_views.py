@@ -6,8 +6,10 @@ time, and in numpy each image costs ~70 small calls (~350 us with Jacobians) and
 us. Here the first factor GTSAM evaluates at a linearization point evaluates every view at once (one
 pass of numpy over all corners, one batched DH Jacobian over all joint vectors) and the factors after it
 take their rows; a factor whose inputs differ from those the batch was computed at recomputes it. The
-numbers are the numpy references' (``board_residual(compiled=False)``, ``pose_residual``), and no numba
-kernel runs: a board log's ``eyesync solve`` does not pay numba's load and first dispatch (~0.5 s).
+formulas are the numpy references' (``board_residual(compiled=False)``, ``pose_residual``), written out
+over all corners; ``tests/test_board_views.py`` holds every factor to the per-view factors' numbers to
+1e-10. No numba kernel runs: a board log's ``eyesync solve`` does not pay numba's load, first dispatch and
+exit (~0.5 s).
 
     e_i = project(theta, T_camera_target_i p_target) - uv_i,   T_camera_target_i = (T_base_flange_i X)^-1 T_base_target
     e_pose_i = Log( FK(q_i; dh + S c)^-1 T_base_flange_i )
