@@ -110,7 +110,6 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     ``graph.linearize`` it replaced (docs/stack.md: GTSAM's Values copies do not bite at this size).
     """
     t0 = time.perf_counter()
-    err0 = graph.error(values)
     params = gtsam.LevenbergMarquardtParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
     # Marquardt's damping (scaled by the Hessian's diagonal): the unknowns span pixels of focal length
@@ -122,8 +121,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     params.setRelativeErrorTol(rel_tol)
     params.setAbsoluteErrorTol(1e-12)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    err0 = optimizer.error()  # the optimizer's own evaluations: each is a pass over every Python factor
     result = optimizer.optimize()
     it = optimizer.iterations()
-    info = SolveInfo(it, err0, graph.error(result), time.perf_counter() - t0, it < max_iterations)
+    info = SolveInfo(it, err0, optimizer.error(), time.perf_counter() - t0, it < max_iterations)
     log.debug("LM: %s", info)
     return result, info
