@@ -23,6 +23,7 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.board_factor import skew_rows
+from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.robot_pose_factor import _log_between
@@ -34,7 +35,7 @@ def corners_batch(R: np.ndarray, t: np.ndarray, bounds: np.ndarray, p_target: np
                   jacobians: bool, theta_jacobian: bool = True):
     """Weighted reprojection residuals of the corners of many images, each through its own pose.
 
-    ``factors.camera.project`` and ``board_residual``'s chain rule, written out over every corner at once
+    ``factors.camera.project`` of every corner at once, and ``board_residual``'s chain rule written out
     (as ``factors.kernels.board.board_points`` does per image): ``d e / d p_camera`` is ``a`` (2, 3) per
     corner, and the derivative along ``xi = [w, v]`` is ``[(q x a) R, a R]`` with ``q = R p_target``.
 
@@ -66,38 +67,16 @@ def corners_batch(R: np.ndarray, t: np.ndarray, bounds: np.ndarray, p_target: np
     p_cam = q + np.repeat(t, np.diff(bounds), axis=0)
     # A point behind the camera has no projection: no weight rather than a wild residual (board_residual).
     front = p_cam[:, 2] > 1e-6
-    X = np.where(front, p_cam[:, 0], 0.0)
-    Y = np.where(front, p_cam[:, 1], 0.0)
-    Z = np.where(front, p_cam[:, 2], 1.0)
-    fx, fy, cx, cy = theta[:4]
-    k1, k2, p1, p2 = theta[4:8]
-    k3 = theta[8] if len(theta) > 8 else 0.0
-    iz = 1.0 / Z
-    x, y = X * iz, Y * iz
-    r2 = x * x + y * y
-    g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy = x * y
-    xd = g * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
-    yd = g * y + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
-    eu = fx * xd + skew * yd + cx - uv[:, 0]
-    ev = fy * yd + cy - uv[:, 1]
+    p_front = np.where(front[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
+    proj, d_uv_d_p, d_uv_d_theta = project(theta, skew, p_front, jacobians=jacobians)
+    eu, ev = proj[:, 0] - uv[:, 0], proj[:, 1] - uv[:, 1]
     w = sqrt_weights(np.sqrt(eu * eu + ev * ev) / pixel_sigma, robust, robust_k) * front
     n = len(uv)
     e = np.empty(2 * n)
     e[0::2], e[1::2] = eu * w, ev * w
     if not jacobians:
         return e, None, None
-    dg = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d g / d r2
-    dxd_dx = g + 2.0 * x * x * dg + 2.0 * p1 * y + 6.0 * p2 * x
-    dxd_dy = 2.0 * x * y * dg + 2.0 * p1 * x + 2.0 * p2 * y
-    dyd_dx = dxd_dy
-    dyd_dy = g + 2.0 * y * y * dg + 6.0 * p1 * y + 2.0 * p2 * x
-    # d(u, v)/d(x, y) = [[fx, s], [0, fy]] @ d(xd, yd)/d(x, y); then d(x, y)/d p_camera, weighted
-    du_dx, du_dy = (fx * dxd_dx + skew * dyd_dx) * w, (fx * dxd_dy + skew * dyd_dy) * w
-    dv_dx, dv_dy = fy * dyd_dx * w, fy * dyd_dy * w
-    a = np.empty((n, 2, 3))
-    a[:, 0, 0], a[:, 0, 1], a[:, 0, 2] = du_dx * iz, du_dy * iz, -(du_dx * x + du_dy * y) * iz
-    a[:, 1, 0], a[:, 1, 1], a[:, 1, 2] = dv_dx * iz, dv_dy * iz, -(dv_dx * x + dv_dy * y) * iz
+    a = d_uv_d_p * w[:, None, None]  # d e / d p_camera (n, 2, 3), weighted
     # d p_camera / d w = -R [p]x = -[q]x R, so a (-[q]x R) = (q x a)^T R; d p_camera / d v = R
     qa = np.empty((n, 2, 6))
     qx, qy, qz = q[:, 0, None], q[:, 1, None], q[:, 2, None]
@@ -110,18 +89,7 @@ def corners_batch(R: np.ndarray, t: np.ndarray, bounds: np.ndarray, p_target: np
         r = slice(2 * c.start, 2 * c.stop)
         J[r, :3] = qa[r, :3] @ R[j]
         J[r, 3:] = qa[r, 3:] @ R[j]
-    J_theta = None
-    if theta_jacobian:
-        J_theta = np.zeros((n, 2, len(theta)))
-        J_theta[:, 0, 0], J_theta[:, 1, 1] = xd * w, yd * w
-        J_theta[:, 0, 2], J_theta[:, 1, 3] = w, w
-        # d(xd, yd)/d(k1, k2, p1, p2, k3)
-        dxd = [x * r2, x * r2 * r2, 2.0 * xy, r2 + 2.0 * x * x] + ([x * r2**3] if len(theta) > 8 else [])
-        dyd = [y * r2, y * r2 * r2, r2 + 2.0 * y * y, 2.0 * xy] + ([y * r2**3] if len(theta) > 8 else [])
-        for j, (ddx, ddy) in enumerate(zip(dxd, dyd)):
-            J_theta[:, 0, 4 + j] = (fx * ddx + skew * ddy) * w
-            J_theta[:, 1, 4 + j] = fy * ddy * w
-        J_theta = J_theta.reshape(2 * n, -1)
+    J_theta = (d_uv_d_theta * w[:, None, None]).reshape(2 * n, -1) if theta_jacobian else None
     return e, J, J_theta
 
 
