@@ -743,8 +743,26 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run one command; its exit status: 0 done, 1 a user error, 2 a usage error, 3 an internal error."""
+def run() -> int:
+    """The ``eyesync`` command: ``main`` in a process of its own (a finished ``solve`` ends at once)."""
+    return main(exit_when_solved=True)
+
+
+def _exit_now(code: int) -> None:
+    """End the process with ``code`` now, without the interpreter's teardown of gtsam, scipy and OpenCV
+    (~0.1 s of a 1-s ``eyesync solve``): what the command wrote is closed (``service.batch`` writes in
+    ``with`` blocks and whole files), and the logging and standard streams are flushed here."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def main(argv: list[str] | None = None, *, exit_when_solved: bool = False) -> int:
+    """Run one command; its exit status: 0 done, 1 a user error, 2 a usage error, 3 an internal error.
+
+    ``exit_when_solved``: a ``solve`` that returns ends the process (``_exit_now``; for ``run``, not for a
+    caller that goes on)."""
     _single_threaded_blas()
     args = build_parser().parse_args(argv)  # usage errors: argparse prints them and exits 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
@@ -752,7 +770,10 @@ def main(argv: list[str] | None = None) -> int:
     name = " ".join(["eyesync", args.command] + ([args.scenario] if args.command == "simdata" else []))
     debug = bool(os.environ.get("EYESYNC_DEBUG"))
     try:
-        return args.func(args)
+        code = args.func(args)
+        if exit_when_solved and args.command == "solve":
+            _exit_now(code)
+        return code
     except EyesyncError as err:
         if debug:
             traceback.print_exc()
@@ -776,4 +797,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run())
