@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from eyesync.service.estimator import Estimator, EstimatorConfig
-from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, refold_at
 from eyesync.service.joint_buffer import JointWindow, SeqWindow
 from eyesync.service.messages import parse
-from example_solves import sigma_distances, solved
+from example_solves import live_cut, sigma_distances
 from eyesync.simdata.line import LineScenario, simulate_line
 
 
@@ -296,17 +295,9 @@ def _live_vs_batch(messages, cut: int, n: int, watched: bool):
     """The batch before line frame ``cut`` as the anchor, the next ``n`` frames folded one at a time as the live
     service does (``watched``: with its further Gauss-Newton passes when due); the live estimate's distance from
     the batch of the same data, in that batch's sigmas (X translation per axis, dt, dz, da)."""
-    line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
-    est, anchor_est, _ = solved(messages[:line_at[cut]])
-    anchor = est.last_line_anchor
     # Up to the joint state that makes the n-th frame ready (joints_after samples past stamp + dt)
-    ready = parse(*messages[line_at[cut + n - 1]]).stamp + anchor.state.dt + 0.04
-    m = next(i for i in range(line_at[cut + n - 1], len(messages))
-             if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
-    same_est, same, lines = solved(messages[:m])
-    frames = [f for f in lines if not used_by_batch(f[0], f[1].stamp, n_messages=line_at[cut],
-                                                     stamp_limit=anchor.stamp_limit)]
-    joints = (same_est.joints.stamps, same_est.joints.positions)
+    c = live_cut(messages, cut, n, 0.04)
+    anchor, anchor_est, same, frames, joints = c.anchor, c.anchor_estimate, c.same, c.frames, c.joints
     live, folded = IncrementalLine(anchor), []
     for f in frames:
         live, done = refold_at(live.anchor, [f], joints, live)

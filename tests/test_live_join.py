@@ -12,10 +12,9 @@ from __future__ import annotations
 import numpy as np
 
 import eyesync.service.line_problem as line_problem
-from eyesync.service.frame_ledger import used_by_batch
 from eyesync.service.incremental import IncrementalLine, joint_step, joints_after, refold_at
 from eyesync.service.messages import parse
-from example_solves import sigma_distances, solved
+from example_solves import live_cut, sigma_distances, solved
 
 CUT = 130  # line frames before the anchor: the whole test motion; frame 130 is the following's first, 40 cm away
 FRAMES = 30  # folded: the following determines da from ~frame 150 on
@@ -23,18 +22,10 @@ FRAMES = 30  # folded: the following determines da from ~frame 150 on
 
 def test_the_live_fold_across_the_join_is_the_batch_but_the_anchors_bend(monkeypatch, example_messages):
     messages = example_messages
-    line_at = [i for i, (t, _) in enumerate(messages) if t == "camera/line"]
-    est, anchor_est, _ = solved(messages[:line_at[CUT]])
-    anchor = est.last_line_anchor
     joint_stamps = [parse(*m).stamp for m in messages if m[0] == "joint_states"]
     step = joint_step(np.asarray(joint_stamps))
-    ready = parse(*messages[line_at[CUT + FRAMES - 1]]).stamp + anchor.state.dt + joints_after(step) * step
-    m = next(i for i in range(line_at[CUT + FRAMES - 1], len(messages))
-             if messages[i][0] == "joint_states" and parse(*messages[i]).stamp >= ready) + 1
-    same_est, same, lines = solved(messages[:m])
-    frames = [f for f in lines if not used_by_batch(f[0], f[1].stamp, n_messages=line_at[CUT],
-                                                     stamp_limit=anchor.stamp_limit)]
-    joints = (same_est.joints.stamps, same_est.joints.positions)
+    c = live_cut(messages, CUT, FRAMES, joints_after(step) * step)
+    anchor, anchor_est, same, frames, joints, m = c.anchor, c.anchor_estimate, c.same, c.frames, c.joints, c.n_messages
     live = IncrementalLine(anchor)
     for f in frames:
         live, _ = refold_at(live.anchor, [f], joints, live)
