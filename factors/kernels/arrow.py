@@ -20,6 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
+from eyesync.factors.kernels.small import cho_solve, cholesky
+
 
 @njit(cache=True)
 def arrow_step(info, H, eta, c, b, k):
@@ -58,43 +60,39 @@ def arrow_step(info, H, eta, c, b, k):
             for m in range(max(0, i - b), i):
                 s -= Lw[i, i - m] * Y[r, m]
             Y[r, i] = s / Lw[i, 0]
-    # S = C_s - Y Y^T, then its Cholesky L_C
-    Lc = np.zeros((c, c))
+    # S = C_s - Y Y^T (the calibration's information, coefficients eliminated), then its Cholesky L_C
+    S = np.empty((c, c))
     for r in range(c):
         for q in range(r + 1):
             s = (info[r, q] + H[r, q]) / (d[r] * d[q])
             for i in range(K):
                 s -= Y[r, i] * Y[q, i]
-            for m in range(q):
-                s -= Lc[r, m] * Lc[q, m]
-            if q == r:
-                if not s > 0.0:
-                    return False, x, cov
-                Lc[r, r] = math.sqrt(s)
-            else:
-                Lc[r, q] = s / Lc[q, q]
-    # Forward: z_w = L_W^-1 g_w, z_c = L_C^-1 (g_c - Y z_w)   (g = eta scaled)
-    z = np.empty(n)
+            S[r, q] = S[q, r] = s
+    try:
+        Lc = cholesky(S)  # NaN on the diagonal where S is not positive definite
+    except Exception:  # noqa: BLE001 - a zero pivot (numba raises ZeroDivisionError): singular
+        return False, x, cov
+    for r in range(c):
+        if not Lc[r, r] > 0.0:
+            return False, x, cov
+    # z_w = L_W^-1 g_w (g = eta scaled); x_c = S^-1 (g_c - Y z_w); x_w = L_W^-T (z_w - Y^T x_c)
+    z = np.empty(K)
     for i in range(K):
         s = eta[c + i] / d[c + i]
         for m in range(max(0, i - b), i):
-            s -= Lw[i, i - m] * z[c + m]
-        z[c + i] = s / Lw[i, 0]
+            s -= Lw[i, i - m] * z[m]
+        z[i] = s / Lw[i, 0]
+    rhs = np.empty((c, 1))
     for r in range(c):
         s = eta[r] / d[r]
         for i in range(K):
-            s -= Y[r, i] * z[c + i]
-        for m in range(r):
-            s -= Lc[r, m] * z[m]
-        z[r] = s / Lc[r, r]
-    # Back: x_c = L_C^-T z_c, x_w = L_W^-T (z_w - Y^T x_c)
-    for r in range(c - 1, -1, -1):
-        s = z[r]
-        for m in range(r + 1, c):
-            s -= Lc[m, r] * x[m]
-        x[r] = s / Lc[r, r]
+            s -= Y[r, i] * z[i]
+        rhs[r, 0] = s
+    x_c = cho_solve(Lc, rhs)
+    for r in range(c):
+        x[r] = x_c[r, 0]
     for i in range(K - 1, -1, -1):
-        s = z[c + i]
+        s = z[i]
         for r in range(c):
             s -= Y[r, i] * x[r]
         for m in range(i + 1, min(K, i + b + 1)):
@@ -102,19 +100,9 @@ def arrow_step(info, H, eta, c, b, k):
         x[c + i] = s / Lw[i, 0]
     for i in range(n):
         x[i] /= d[i]
-    # Calibration covariance (scaled) S^-1 = M^T M, M = L_C^-1; its leading (k, k), unscaled
-    M = np.zeros((c, c))
-    for j in range(c):
-        M[j, j] = 1.0 / Lc[j, j]
-        for r in range(j + 1, c):
-            s = 0.0
-            for m in range(j, r):
-                s -= Lc[r, m] * M[m, j]
-            M[r, j] = s / Lc[r, r]
+    # The calibration's covariance (scaled) S^-1; its leading (k, k), unscaled
+    S_inv = cho_solve(Lc, np.eye(c))
     for i in range(k):
-        for j in range(i + 1):
-            s = 0.0
-            for r in range(max(i, j), c):
-                s += M[r, i] * M[r, j]
-            cov[i, j] = cov[j, i] = s / (d[i] * d[j])
+        for j in range(k):
+            cov[i, j] = S_inv[i, j] / (d[i] * d[j])
     return True, x, cov
