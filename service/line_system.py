@@ -136,10 +136,13 @@ class LineSystem:
         if (self.compiled and jacobians and self.images.n_images <= min(_FRAME_IMAGES, self.chunk_images)
                 and 0 not in self._noise and 0 in self._s_cache):
             return self._evaluate_frames(st, flange, into)
-        out = LineNormal(0.0) if into is None else into
-        if jacobians and into is None:
+        if into is not None:
+            out = into
+        elif jacobians:
             out = LineNormal(0.0, np.zeros((n_cal, n_cal)), np.zeros((n_cal, K)), np.zeros((K, K)), np.zeros(n_cal),
                              np.zeros(K))
+        else:
+            out = LineNormal(0.0)
         for a in range(0, self.images.n_images, self.chunk_images):
             b = min(a + self.chunk_images, self.images.n_images)
             imgs = self.images.chunk(a, b)
