@@ -201,7 +201,11 @@ def test_a_stuck_log_process_costs_counted_records_not_memory(tmp_path, board_si
         stuck = service.status()["log_pid"]
         os.kill(stuck, signal.SIGSTOP)
         try:
-            publish(s, "sl", msgs)
+            # A few first, sent to the stopped child (under load the worker's first hand-over could hold them
+            # all: one blob over the bound, counted lost whole, and nothing left pending), then the rest.
+            publish(s, "sl", msgs[:3])
+            assert wait_for(lambda: service.status()["pending_bytes"]["log"] > 0)
+            publish(s, "sl", msgs[3:])
             assert wait_for(lambda: _taken(service, len(msgs)))
             time.sleep(0.2)
             assert 0 < service.status()["pending_bytes"]["log"] <= 16 * 1024
