@@ -170,7 +170,7 @@ class Estimator:
             return sum(self.add("joint_states", p) for p in payloads)
         stamps, seqs, positions = parsed
         self.joints.add_batch(stamps, seqs, positions)
-        self._newest_joint = max(self._newest_joint, float(stamps.max()))
+        self._newest_joint = max(self._newest_joint, max(stamps))
         return len(payloads)
 
     def _accept(self, topic: str, msg) -> None:

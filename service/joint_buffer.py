@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import operator
 
 import numpy as np
 
@@ -47,18 +48,18 @@ class JointBuffer:
         self._seq_range = (lo, hi) if self._seq_range is None else (min(lo, self._seq_range[0]),
                                                                     max(hi, self._seq_range[1]))
 
-    def add_batch(self, stamps: np.ndarray, seqs: np.ndarray, positions: np.ndarray) -> None:
-        """``add`` of states (B,) s, (B,) seqs, (B, n) rad that ``seen.check_batch`` has just accepted."""
-        t, positions = stamps.tolist(), np.array(positions)  # a copy: rows of it are kept
+    def add_batch(self, stamps: list[float], seqs: list[int], positions: list) -> None:
+        """``add`` of states [B] s, [B] seqs, [B][n] rad that ``seen.check_batch`` has just accepted."""
+        t, positions = list(stamps), np.array(positions, dtype=float)  # a copy: rows of it are kept
         positions.flags.writeable = False
-        if (not self._stamps or t[0] >= self._stamps[-1]) and all(b >= a for a, b in zip(t, t[1:])):
+        if (not self._stamps or t[0] >= self._stamps[-1]) and rising(t):
             self._stamps.extend(t)
-            self._seqs.extend(seqs.tolist())
+            self._seqs.extend(seqs)
             self._positions.extend(positions)
-            self._counted(int(seqs.min()), int(seqs.max()), len(t))
+            self._counted(min(seqs), max(seqs), len(t))
             self._cache = None
             return
-        for stamp, seq, q in zip(t, seqs.tolist(), positions):
+        for stamp, seq, q in zip(t, seqs, positions):
             self.add(JointState(stamp, seq, q))
 
     def prune(self, keep: np.ndarray) -> int:
@@ -164,9 +165,9 @@ class JointWindow:
         self._q[self._n] = position
         self._n += 1
 
-    def add_batch(self, stamps: np.ndarray, positions: np.ndarray) -> None:
-        """``add`` of states (B,) s, (B, n) rad in arrival order."""
-        if self._n + len(stamps) > self.capacity or self._q.shape[1] != positions.shape[1]:
+    def add_batch(self, stamps: list[float], positions: list) -> None:
+        """``add`` of states [B] s, [B][n] rad in arrival order (lists: the live service takes 1-4 at a time)."""
+        if self._n + len(stamps) > self.capacity or self._q.shape[1] != len(positions[0]):
             for t, q in zip(stamps, positions):
                 self.add(t, q)
             return
@@ -174,9 +175,9 @@ class JointWindow:
         self._t[a:b] = stamps
         self._q[a:b] = positions
         self._n = b
-        if stamps[0] < self._last or np.any(np.diff(stamps) < 0):
+        if stamps[0] < self._last or not rising(stamps):
             self._sorted = False
-        self._last = max(self._last, float(stamps.max()))
+        self._last = max(self._last, float(max(stamps)))
 
     def _sort(self) -> None:
         if not self._sorted:
@@ -201,6 +202,11 @@ class JointWindow:
         a, b = np.searchsorted(t, t0), np.searchsorted(t, t1, side="right")
         a, b = max(a - margin, 0), min(b + margin, self._n)
         return t[a:b].copy(), self._q[a:b].copy()
+
+
+def rising(xs: list, strictly: bool = False) -> bool:
+    """Whether ``xs`` never falls (``strictly``: always rises); the loop in C (``map`` over ``operator``)."""
+    return all(map(operator.lt if strictly else operator.le, xs, xs[1:]))
 
 
 def publisher_restarted(seq: int, stamp: float | None, max_seq: int, newest_stamp: float) -> bool:
@@ -251,11 +257,11 @@ class SeqWindow:
                 self._seen.discard(self._order.popleft())
         return None
 
-    def check_batch(self, seqs: np.ndarray, stamps: np.ndarray) -> bool:
+    def check_batch(self, seqs: list[int], stamps: list[float]) -> bool:
         """``check`` of many messages in order, when all are new: ``True`` (remembered), else ``False`` with
         nothing changed (the caller checks each, for its reason). The common case: seqs rising past the max."""
-        seq_list, stamp_list = seqs.tolist(), stamps.tolist()
-        if seq_list[0] <= self._max or any(b <= a for a, b in zip(seq_list, seq_list[1:])):
+        seq_list, stamp_list = list(seqs), list(stamps)
+        if seq_list[0] <= self._max or not rising(seq_list, strictly=True):
             return False
         idents = list(zip(seq_list, stamp_list))
         if not self._seen.isdisjoint(idents):

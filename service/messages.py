@@ -25,6 +25,7 @@ not by a schema library.
 from __future__ import annotations
 
 import contextvars
+import itertools
 import json
 import logging
 import math
@@ -542,12 +543,14 @@ def _joint_state_fast(payload: bytes) -> JointState | None:
     return None
 
 
-def _plain_objects(payloads: list[bytes]) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
+def _plain_objects(payloads: list[bytes]) -> tuple[list[dict], list[float], list[int]] | None:
     """The payloads decoded at once when each is plainly one object of three numeric fields ``stamp``, ``seq``
-    and one more: ``(objects, stamps (B,) s, seqs (B,) int64)``, stamps and seqs in range; else ``None``.
+    and one more: ``(objects, stamps [B] s, seqs [B])``, stamps and seqs in range; else ``None``.
 
     Booleans would pass as 1.0 / 0.0 and numeric strings as numbers in the arrays the callers build: no
     "true", no "false", and no quote but those of the three keys (no string value, no name, no other field).
+    Plain Python on purpose: the live service takes 1-4 joint states at a time, where each numpy call on
+    arrays that small costs more than the Python loop over them.
     """
     if not payloads or any(len(p) > MAX_PAYLOAD_BYTES for p in payloads):
         return None
@@ -558,37 +561,51 @@ def _plain_objects(payloads: list[bytes]) -> tuple[list[dict], np.ndarray, np.nd
         objs = orjson.loads(blob)
         if len(objs) != len(payloads):
             return None  # a payload that was not one object ("1, 2" joins as two)
-        stamps = np.array([o["stamp"] for o in objs], dtype=float)
-        seqs = np.array([o["seq"] for o in objs])
-    except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):  # nested, not objects
+        stamps = [o["stamp"] for o in objs]
+        seqs = [o["seq"] for o in objs]
+    except (orjson.JSONDecodeError, KeyError, TypeError, IndexError):  # nested, not objects
         return None
-    if seqs.dtype != np.int64 or stamps.ndim != 1 or not np.all(np.abs(stamps) < MAX_ABS_STAMP) or seqs.min() < 0:
-        return None  # NaN (a null) fails the comparison
-    return objs, stamps, seqs
+    if not set(map(type, stamps)) <= _NUMBERS or set(map(type, seqs)) != {int}:
+        return None  # a null, a list, a float seq
+    if not (-MAX_ABS_STAMP < min(stamps) and max(stamps) < MAX_ABS_STAMP and min(seqs) >= 0 and max(seqs) < 2**63):
+        return None
+    return objs, [float(t) for t in stamps], seqs
 
 
-def joint_states_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Many plainly valid, unnamed joint states at once: ``(stamps (B,) s, seqs (B,) int64, positions (B, n))``.
+_NUMBERS = {float, int}  # the types of JSON numbers as orjson decodes them (bool is refused apart)
+
+
+def joint_states_fast(payloads: list[bytes]) -> tuple[list[float], list[int], list[list[float]]] | None:
+    """Many plainly valid, unnamed joint states at once: ``(stamps [B] s, seqs [B], positions [B][n] rad)``.
 
     ``None`` when any one of them is not plainly valid: the caller then parses each (``parse``), with its
     precise error. Whatever this accepts, ``parse`` accepts with the same values (it is only stricter): at
     5x real time a joint state one at a time cost the live service's worker ~60 us, most of its time.
+    Angles may be ints (JSON numbers); whoever stores them converts to float.
     """
     plain = _plain_objects(payloads)
     if plain is None:
         return None
     objs, stamps, seqs = plain
     try:
-        positions = np.array([o["position"] for o in objs], dtype=float)
-    except (KeyError, TypeError, ValueError):  # ragged, nested
+        rows = [o["position"] for o in objs]
+    except KeyError:
         return None
-    if positions.ndim != 2 or not 0 < positions.shape[1] <= MAX_JOINTS or not np.all(np.isfinite(positions)):
+    n = len(rows[0]) if type(rows[0]) is list else 0
+    if not 0 < n <= MAX_JOINTS or set(map(type, rows)) != {list} or set(map(len, rows)) != {n}:
+        return None  # not lists, ragged
+    if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBERS:
+        return None  # nested, null
+    try:  # 1e999 parses as inf; two finite angles whose sum overflows only send the batch one at a time
+        if not math.isfinite(sum(itertools.chain.from_iterable(rows))):
+            return None
+    except OverflowError:  # an integer angle beyond any float
         return None
-    return stamps, seqs, positions
+    return stamps, seqs, rows
 
 
-def line_detections_fast(payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Many plainly valid line detections at once: ``(stamps (B,) s, seqs (B,) int64, points (P, 2) px,
+def line_detections_fast(payloads: list[bytes]) -> tuple[list[float], list[int], np.ndarray, np.ndarray] | None:
+    """Many plainly valid line detections at once: ``(stamps [B] s, seqs [B], points (P, 2) px,
     starts (B + 1,))``, detection ``i``'s points ``points[starts[i]:starts[i + 1]]``.
 
     ``None`` when any one is not plainly valid (the caller then parses each, with its precise error);

@@ -120,36 +120,41 @@ class RobotClock:
         if isinstance(msg, JointState):
             self.stamp, self._refused = float(msg.stamp), None
 
-    def check_joint_batch(self, stamps: np.ndarray, positions: np.ndarray, setup: Setup | None) -> bool:
-        """``check`` of unnamed joint states (B,) s, (B, n) rad, each as if the one before was accepted, all at
+    def check_joint_batch(self, stamps: list[float], positions: list[list[float]], setup: Setup | None) -> bool:
+        """``check`` of unnamed joint states [B] s, [B][n] rad, each as if the one before was accepted, all at
         once: ``True`` when every one passes (then call ``accepted_batch``), ``False`` when any would not (the
-        caller checks each, for its precise error). Changes nothing."""
+        caller checks each, for its precise error). Changes nothing. Plain Python (``messages._plain_objects``)."""
         if self._refused is not None:
             return False  # the reset rule above: rare, one at a time
-        prev = np.concatenate([[stamps[0] if self.stamp is None else self.stamp], stamps[:-1]])
-        if np.any(np.abs(stamps - prev) > STAMP_WINDOW):
-            return False
+        ref = stamps[0] if self.stamp is None else self.stamp
+        lo, hi = min(stamps), max(stamps)
+        if max(hi, ref) - min(lo, ref) > STAMP_WINDOW:  # then no step need be: each one checked
+            if any(abs(b - a) > STAMP_WINDOW for a, b in zip([ref, *stamps], stamps)):
+                return False
         lim = _limits(setup)
         if lim is None:
-            if positions.min() < -DEFAULT_JOINT_LIMIT or positions.max() > DEFAULT_JOINT_LIMIT:
-                return False
-        elif positions.shape[1] != len(lim[0]) or np.any((positions < lim[0]) | (positions > lim[1])):
+            return -DEFAULT_JOINT_LIMIT <= min(map(min, positions)) and max(map(max, positions)) <= DEFAULT_JOINT_LIMIT
+        lower, upper = lim
+        if len(positions[0]) != len(lower):
             return False
+        for column, a, b in zip(zip(*positions), lower, upper):  # per joint: 2n C calls, not n x B comparisons
+            if min(column) < a or max(column) > b:
+                return False
         return True
 
-    def accepted_batch(self, stamps: np.ndarray) -> None:
-        """``accepted`` of joint states stamped ``stamps`` (B,) s, in order."""
+    def accepted_batch(self, stamps: list[float]) -> None:
+        """``accepted`` of joint states stamped ``stamps`` [B] s, in order."""
         self.stamp, self._refused = float(stamps[-1]), None
 
 
 def accept_joint_batch(payloads: list[bytes], setup: Setup | None, n_joints: int | None, clock: RobotClock,
-                       seen) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                       seen) -> tuple[list[float], list[int], list[list[float]]] | None:
     """Parse, check and take unnamed joint states in order, all at once: ``(stamps, seqs, positions)`` when
     every one is plainly valid (``messages.joint_states_fast``), ``n_joints`` long (None: any), plausible
     (``clock.check_joint_batch``) and new (``seen``, a ``SeqWindow``: ``check_batch``); then the clock and
     ``seen`` have taken them. ``None`` changes nothing: the caller checks each, for its own verdict."""
     parsed = joint_states_fast(payloads)
-    if (parsed is None or n_joints not in (None, parsed[2].shape[1])
+    if (parsed is None or n_joints not in (None, len(parsed[2][0]))
             or not clock.check_joint_batch(parsed[0], parsed[2], setup) or not seen.check_batch(parsed[1], parsed[0])):
         return None
     clock.accepted_batch(parsed[0])
@@ -166,7 +171,7 @@ def accept_line_batch(payloads: list[bytes], setup: Setup, clock: RobotClock, se
     if parsed is None:
         return None
     stamps, seqs, points, starts = parsed
-    if clock.stamp is not None and np.any(np.abs(stamps - clock.stamp) > STAMP_WINDOW):
+    if clock.stamp is not None and max(max(stamps) - clock.stamp, clock.stamp - min(stamps)) > STAMP_WINDOW:
         return None
     w, h = setup.camera.width, setup.camera.height
     mu, mv = PIXEL_MARGIN * w, PIXEL_MARGIN * h
@@ -174,7 +179,7 @@ def accept_line_batch(payloads: list[bytes], setup: Setup, clock: RobotClock, se
     if u.min() < -mu or u.max() > w + mu or v.min() < -mv or v.max() > h + mv or not seen.check_batch(seqs, stamps):
         return None
     out = []
-    for i, (t, n) in enumerate(zip(stamps.tolist(), seqs.tolist())):
+    for i, (t, n) in enumerate(zip(stamps, seqs)):
         uv = points[starts[i]:starts[i + 1]].copy()  # each detection owns its points (a window may drop others)
         uv.flags.writeable = False
         out.append(LineDetection(t, n, uv))

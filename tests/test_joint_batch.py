@@ -33,6 +33,9 @@ def test_plainly_valid_joint_states_parse_as_one_at_a_time():
     _payload(stamp=1e11), _payload(q=()), _payload(q=(0.1, None)), _payload(q=(0.1, "x")),
     _payload(q=((0.1, 0.2),)), b'{"stamp": 1.0, "seq": 1}', b'[1.0, 2.0]', b'{"stamp": 1.0}, {"seq": 2}',
     b'{"stamp": 1.0, "seq": 1, "position": [0.1, 0.2', b'\xff',
+    b'{"stamp": 1.0, "seq": 1, "position": [1e999, 0.2]}',  # inf
+    b'{"stamp": 1.0, "seq": 1, "position": [1' + b"0" * 400 + b', 0.2]}',  # an integer beyond any float
+    b'{"stamp": 1e999, "seq": 1, "position": [0.1, 0.2]}', b'{"stamp": [1.0], "seq": 1, "position": [0.1]}',
 ])
 def test_anything_not_plainly_valid_leaves_the_batch_to_one_at_a_time(bad):
     good = [_payload(1.0, 0), _payload(1.001, 1, (0.1, 0.2))]  # a second length: ragged with the first
@@ -71,22 +74,48 @@ def test_the_clock_and_limits_batch_says_yes_only_when_each_would_pass(case):
             with pytest.raises(MessageError):
                 c.check(parse("joint_states", _payload(100.0 + 2 * STAMP_WINDOW, 1)), None)
     each = _one_at_a_time_clock(reference, stamps, positions)
-    together = clock.check_joint_batch(stamps, positions, None)
+    together = clock.check_joint_batch(stamps.tolist(), positions.tolist(), None)
     assert together == all(each) or case == "reset"
     assert together == (case == "plain")  # "reset": all would pass, but the batch leaves the rule to each
     if together:
-        clock.accepted_batch(stamps)
+        clock.accepted_batch(stamps.tolist())
         assert clock.stamp == reference.stamp
+
+
+@pytest.mark.parametrize("bad_joint", [None, 0, 5])
+def test_the_setups_joint_limits_batch_refuses_what_one_at_a_time_refuses(bad_joint):
+    from eyesync.simdata.board import BoardScenario, simulate_board
+
+    raw = simulate_board(BoardScenario(n_views=3, seed=1)).setup
+    raw["robot"]["joint_limits"] = [[-1.0 - 0.1 * j, 1.0 + 0.1 * j] for j in range(6)]
+    setup = parse("setup", json.dumps(raw).encode())
+    positions = np.random.default_rng(4).uniform(-0.9, 0.9, (30, 6))
+    positions[3] = [-1.0 - 0.1 * j for j in range(6)]  # on the limits: allowed
+    if bad_joint is not None:
+        positions[17, bad_joint] = 1.0 + 0.1 * bad_joint + 1e-9
+    stamps = (50.0 + 0.001 * np.arange(30)).tolist()
+    each = []
+    for i, (t, q) in enumerate(zip(stamps, positions)):
+        msg = parse("joint_states", _payload(t, i, q))
+        try:
+            RobotClock().check(msg, setup)
+            each.append(True)
+        except MessageError:
+            each.append(False)
+    assert RobotClock().check_joint_batch(stamps, positions.tolist(), setup) == all(each) == (bad_joint is None)
+    assert not RobotClock().check_joint_batch(stamps, positions[:, :5].tolist(), setup)  # five angles: not this robot
 
 
 def test_the_seq_batch_remembers_what_one_at_a_time_would_and_refuses_anything_else():
     window, reference = SeqWindow(size=100), SeqWindow(size=100)
     seqs, stamps = np.arange(150), 1.0 + 0.001 * np.arange(150)
+    seqs, stamps = seqs.tolist(), stamps.tolist()
     assert window.check_batch(seqs[:60], stamps[:60]) and window.check_batch(seqs[60:], stamps[60:])
     assert all(reference.check(int(n), float(t)) is None for n, t in zip(seqs, stamps))
     assert window._seen == reference._seen and window._max == reference._max  # noqa: SLF001
-    assert not window.check_batch(np.array([150, 149]), np.array([2.0, 2.1]))  # not rising
-    assert not window.check_batch(np.array([120, 151]), np.array([1.12, 2.0]))  # a duplicate among them
+    assert not window.check_batch([150, 149], [2.0, 2.1])  # not rising
+    assert not window.check_batch([150, 150], [2.0, 2.1])  # not strictly
+    assert not window.check_batch([120, 151], [1.12, 2.0])  # a duplicate among them
     assert window.check(150, 2.0) is None  # nothing was remembered by the refused batches
 
 
@@ -95,8 +124,8 @@ def test_a_batch_enters_the_live_window_as_states_one_at_a_time_would():
     stamps, positions = np.sort(rng.uniform(0, 1, 30)), rng.normal(size=(30, 6))
     stamps[[5, 6]] = stamps[[6, 5]]  # one late state
     a, b = JointWindow(capacity=40), JointWindow(capacity=40)
-    a.add_batch(stamps[:20], positions[:20])
-    a.add_batch(stamps[20:], positions[20:])  # past the capacity: the window halves as one at a time does
+    a.add_batch(stamps[:20].tolist(), positions[:20].tolist())
+    a.add_batch(stamps[20:].tolist(), positions[20:].tolist())  # past the capacity: the window halves as one at a time does
     for t, q in zip(stamps, positions):
         b.add(t, q)
     for x, y in zip(a.around(0.0, 1.0, margin=0), b.around(0.0, 1.0, margin=0)):
