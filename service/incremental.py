@@ -279,7 +279,16 @@ class IncrementalLine:
         return LineNormal(0.0, H[:c, :c], H[:c, c:], H[c:, c:], self.eta[:c], self.eta[c:])
 
     def fold(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold:
-        """Linearize ``dets`` at the anchor and add them. ``joints`` must cover each ``stamp + dt``."""
+        """Linearize ``dets`` at the anchor and add them. ``joints`` ((M,) s, (M, n) rad) must cover each
+        ``stamp + dt``; they are not kept."""
+        try:
+            return self._fold(dets, joints)
+        finally:
+            # The solver process sends its refolded updater to the service: the joint window a refold had read
+            # (~3.5 MB at 5x real time) made unpickling each answer hold the service's worker 3-14 ms.
+            self._system.joints = self._system.images = None
+
+    def _fold(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold:
         a = self.anchor
         st = a.state
         if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:

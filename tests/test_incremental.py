@@ -255,6 +255,27 @@ def test_refold_at_a_new_anchor_takes_the_frames_whose_joint_states_came(three_q
     assert len(again) >= len(frames) - len(folded) - 2  # the last frames lack joint states after them
 
 
+def test_what_the_solver_process_sends_does_not_carry_the_joints_it_folded_with(three_quarters):
+    """The refolded updater travels to the service pickled: the joint window a fold read is not in it (it had
+    been ~3.5 MB at 5x real time, 3-14 ms of the service's worker to unpickle each answer)."""
+    import pickle
+
+    from eyesync.service.incremental import refold_at
+
+    anchor, dets = three_quarters.anchor, three_quarters.dets
+    frames = list(enumerate(dets, start=three_quarters.cut))
+    stamps, positions = three_quarters.joints
+    sizes = []
+    for repeat in (1, 20):  # the same joint states, and a window 20 times as long before them
+        early = stamps[0] - (repeat - 1) * (stamps[-1] - stamps[0] + 1.0)
+        before = np.linspace(early, stamps[0] - 1.0, (repeat - 1) * len(stamps)) if repeat > 1 else stamps[:0]
+        joints = (np.concatenate([before, stamps]), np.vstack([np.zeros((len(before), positions.shape[1])), positions]))
+        live, folded = refold_at(anchor, frames, joints)
+        assert len(folded) > 20
+        sizes.append(len(pickle.dumps(live, protocol=pickle.HIGHEST_PROTOCOL)))
+    assert sizes[1] == sizes[0] < stamps.nbytes + positions.nbytes
+
+
 def test_few_images_add_their_coefficient_blocks_as_slices(three_quarters, monkeypatch):
     """The live fold's slice path of the joint-noise correction equals the batch's scatter."""
     import eyesync.service.line_system as line_system
