@@ -21,8 +21,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs  # LAPACK direct: scipy.linalg's wrappers cost
-# ~10-15 us a call, 3-4x the factorization of the live system (n ~ 40-60) at every published estimate
 
 from eyesync.factors.errors import EyesyncError
 
@@ -72,6 +70,15 @@ def _not_pd(A: np.ndarray, names, what: str, raw: np.ndarray | None = None) -> N
     return NotPositiveDefinite(f"{what}: the system is not positive definite; undetermined: {', '.join(free)}", free)
 
 
+def _lapack_calls():
+    """scipy's LAPACK routines ``(dpotrf, dpotrs, dtrtrs)``, called direct: scipy.linalg's wrappers cost ~10-15 us a
+    call, 3-4x the factorization of the live system (n ~ 40-60) at every published estimate. Imported at
+    the first call: a board log's solve (square roots by numpy's QR) then loads no scipy (~0.2 s)."""
+    from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs
+
+    return dpotrf, dpotrs, dtrtrs
+
+
 def _lapack(result) -> np.ndarray:
     """The solution of a LAPACK triangular or Cholesky solve ``(x, info)``; ``info`` is nonzero only for a
     singular triangle, which a successful ``dpotrf`` never gives."""
@@ -99,16 +106,16 @@ class ScaledCholesky:
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``x`` with ``(A + damping D^2) x = b``; ``b`` (n,) or (n, m)."""
         d = self.d if np.ndim(b) == 1 else self.d[:, None]
-        return _lapack(dpotrs(self.L, b / d, lower=1)) / d
+        return _lapack(_lapack_calls()[1](self.L, b / d, lower=1)) / d
 
     def inverse(self) -> np.ndarray:
         """``(A + damping D^2)^-1`` (n, n): the covariance."""
         n = len(self.d)
-        return _lapack(dpotrs(self.L, np.eye(n), lower=1)) / np.outer(self.d, self.d)
+        return _lapack(_lapack_calls()[1](self.L, np.eye(n), lower=1)) / np.outer(self.d, self.d)
 
     def leading_covariance(self, k: int) -> np.ndarray:
         """``(A^-1)[:k, :k]`` (k, k) by ``k`` triangular solves: ``Z^T Z``, ``Z = L^-1 [I_k; 0]``."""
-        Z = _lapack(dtrtrs(self.L, np.eye(len(self.d), k), lower=1))
+        Z = _lapack(_lapack_calls()[2](self.L, np.eye(len(self.d), k), lower=1))
         return (Z.T @ Z) / np.outer(self.d[:k], self.d[:k])
 
     def log_det(self) -> float:
@@ -131,7 +138,7 @@ def scaled_cholesky(A: np.ndarray, *, damping: float = 0.0, names=None, what: st
     As = A / np.outer(d, d)
     if damping:
         As[np.diag_indices_from(As)] += damping
-    L, info = dpotrf(As, lower=1, clean=1)  # clean: the upper triangle zeroed
+    L, info = _lapack_calls()[0](As, lower=1, clean=1)  # clean: the upper triangle zeroed
     if info != 0:  # > 0: the leading minor of that order is not positive definite
         raise _not_pd(As, names, what, A)
     if not math.isfinite(L.trace()):  # NaN or inf in A: LAPACK does not always say so

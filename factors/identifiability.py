@@ -3,8 +3,10 @@
 Robot calibration's standard answer (Hollerbach & Wampler's survey; QR-based identifiable parameter
 sets): scale the parameters by their prior sigmas, take the information the data gives them with every
 other unknown (hand-eye, target pose, flange poses, intrinsics) marginalized, and run QR with column
-pivoting on its square root. Pivots come out in order of how much each parameter adds beyond those
-before it; the first ones whose added information clears a threshold are the identifiable set. Every
+pivoting on its square root, here as the same greedy pivoting on the information itself (pivoted
+Cholesky: the squared partial column norms QR pivots on are these Schur complements' diagonals). Pivots
+come out in order of how much each parameter adds beyond those before it; the first ones whose added
+information clears a threshold are the identifiable set. Every
 other parameter is fixed at its nominal value (the gauge), and the selected parameter it is confounded
 with carries the combination: of three parallel joints only ``d_2 + d_3 + d_4`` is seen, and ``d_2``
 (the first pivot of the three) carries it.
@@ -15,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 
 
@@ -56,7 +57,7 @@ def data_information(posterior_cov: np.ndarray, prior_sigma: np.ndarray) -> np.n
 
 def identifiable_subset(F: np.ndarray, names: tuple[str, ...], prior_sigma: np.ndarray,
                         min_information: float = 3.0, combination_tol: float = 0.05) -> Identifiability:
-    """Pivoted QR on the square root of the scaled data information ``F`` (m, m).
+    """Pivoted QR on the square root of the scaled data information ``F`` (m, m) (``greedy_pivots``).
 
     Parameters
     ----------
@@ -75,12 +76,8 @@ def identifiable_subset(F: np.ndarray, names: tuple[str, ...], prior_sigma: np.n
     m = len(names)
     if m == 0:
         return Identifiability((), (), {}, np.zeros(0))
-    w, U = np.linalg.eigh(F)
-    L = (U * np.sqrt(np.clip(w, 0.0, None))).T  # F = L^T L
-    _, R, piv = scipy.linalg.qr(L, pivoting=True, mode="economic")
-    added = np.zeros(m)
-    added[piv[:len(R)]] = np.abs(np.diag(R)) ** 2
-    rank = int(np.sum(np.abs(np.diag(R)) ** 2 >= min_information))
+    piv, added = greedy_pivots(F)
+    rank = int(np.sum(added[piv] >= min_information))
     sel = np.sort(piv[:rank])
     rest = np.setdiff1d(np.arange(m), sel)
     sig = np.asarray(prior_sigma, dtype=float)
@@ -105,6 +102,31 @@ def identifiable_subset(F: np.ndarray, names: tuple[str, ...], prior_sigma: np.n
                        if carriers else "held at the Setup's value: confounded with the other unknowns")
     names = tuple("".join(terms[int(k)]) for k in sel)
     return Identifiability(tuple(int(k) for k in sel), names, gauge, added)
+
+
+def greedy_pivots(F: np.ndarray, tie_rtol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Column-pivoted QR of a square root of the PSD ``F`` (m, m), by pivoted Cholesky of ``F``: the order
+    of the pivots (m,) and what each parameter adds (m,), its Schur-complement diagonal given those before.
+
+    Each step takes the largest remaining diagonal; within ``tie_rtol`` of it, the first such parameter (the
+    d's of three parallel joints tie exactly in exact arithmetic: rounding must not choose among them).
+    What is left once no diagonal is positive adds 0. In numpy: scipy's ``qr(pivoting=True)`` alone cost a
+    board log's ``eyesync solve`` ~0.2 s of imports (scipy._lib's)."""
+    S = 0.5 * (F + F.T)
+    m = len(S)
+    free, order, added = np.ones(m, bool), [], np.zeros(m)
+    for _ in range(m):
+        d = np.where(free, np.diag(S), -np.inf)
+        top = d.max()
+        if not top > 0.0:
+            break
+        k = int(np.flatnonzero(d >= top * (1.0 - tie_rtol))[0])
+        order.append(k)
+        added[k], free[k] = S[k, k], False
+        col = S[:, k] / np.sqrt(S[k, k])
+        S = S - np.outer(col, col)
+    order += [int(j) for j in np.flatnonzero(free)]
+    return np.array(order, dtype=int), added
 
 
 def _term(a: float, name: str) -> str:

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import exposure_flange_poses
@@ -262,6 +261,8 @@ class LineSystem:
             lSw = lam[:, None] * Sw
             H_w = Sw.T @ lSw
         else:
+            import scipy.sparse  # here: a board log's solve loads no scipy (~0.2 s of imports)
+
             Sw = scipy.sparse.csr_matrix((ev.J_coef.ravel(), ev.coef_idx.ravel(), np.arange(0, 4 * P + 1, 4)),
                                          shape=(P, K))
             lSw = Sw.multiply(lam[:, None]).tocsr()

@@ -131,22 +131,22 @@ def test_flange_poses_are_the_per_view_factors(robot, with_c):
 
 
 def test_solve_of_a_board_log_loads_no_numba(tmp_path):
-    """The whole process, as a user runs it: numba, scipy.spatial and zenoh stay unloaded."""
+    """The whole process, as a user runs it: numba, scipy and zenoh stay unloaded (their imports were ~0.5 s)."""
     from eyesync.clients.simfiles import write_simulation
     from eyesync.simdata.board import BoardScenario, simulate_board
 
     log = write_simulation(simulate_board(BoardScenario(robot="table2", n_views=6, seed=3)), tmp_path / "b.mcap")[0]
     code = ("import sys, json; from eyesync.clients.cli import main; rc = main(sys.argv[1:]); "
             "print(json.dumps({'rc': rc, 'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('numba', 'zenoh', 'scipy'))}))")
+            "('numba', 'zenoh', 'scipy', 'gtsam'))}))")
     r = subprocess.run([sys.executable, "-c", code, "solve", str(log), "--out", str(tmp_path / "out"), "--quiet"],
                        capture_output=True, text=True, timeout=120, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["rc"] == 0 and (tmp_path / "out" / "b.json").is_file()
     loaded = out["modules"]
-    assert not [m for m in loaded if m.split(".")[0] in ("numba", "zenoh") or m.startswith("scipy.spatial")], loaded
-    assert "scipy.linalg" in loaded  # the identifiable set's pivoted QR: the check sees the modules
+    assert not [m for m in loaded if m.split(".")[0] in ("numba", "zenoh", "scipy")], loaded
+    assert "gtsam" in loaded  # the check sees the modules
 
 
 def test_cli_copy_of_the_default_endpoint():

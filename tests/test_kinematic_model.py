@@ -59,6 +59,31 @@ def test_pivoted_qr_finds_a_sum_and_names_it():
     np.testing.assert_allclose(data_information(C, prior), H * np.outer(prior, prior), atol=1e-12)
 
 
+def test_the_greedy_pivots_are_those_of_lapacks_pivoted_qr_and_ties_go_to_the_first():
+    """``greedy_pivots`` (pivoted Cholesky of F) against scipy's column-pivoted QR of a square root of F."""
+    import scipy.linalg
+
+    from eyesync.factors.identifiability import greedy_pivots
+
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        m = int(rng.integers(2, 20))
+        r = int(rng.integers(1, m + 1))
+        J = rng.normal(size=(30, r)) @ rng.normal(size=(r, m)) * 10 ** rng.uniform(-1, 3, m)
+        F = J.T @ J
+        w, U = np.linalg.eigh(F)
+        _, R, piv = scipy.linalg.qr((U * np.sqrt(np.clip(w, 0, None))).T, pivoting=True, mode="economic")
+        order, added = greedy_pivots(F)
+        rank = int(np.sum(np.abs(np.diag(R)) ** 2 >= 3.0))
+        assert list(order[:rank]) == list(piv[:rank]), trial
+        np.testing.assert_allclose(added[order[:rank]], np.diag(R)[:rank] ** 2, rtol=1e-6)
+    # Two parameters the data see only as one (parallel joints' d): the first carries them, not rounding.
+    J = rng.normal(size=(30, 4))
+    J[:, 2] = J[:, 1]
+    order, added = greedy_pivots(J.T @ J)
+    assert list(order).index(1) < list(order).index(2) and added[2] < 1e-9 * added[1]
+
+
 def test_published_robot_reproduces_the_fit_and_parallel_joints_share_one_d():
     # The KR6's joints 2 and 3 are parallel (alpha_2 = 0): only d_2 + d_3 is seen, carried by one of them.
     sim, msgs = _sim(BoardScenario(robot="table2", n_views=20, pixel_sigma=0.5, seed=5))
