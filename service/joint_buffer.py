@@ -48,8 +48,8 @@ class JointBuffer:
         self._seq_range = (lo, hi) if self._seq_range is None else (min(lo, self._seq_range[0]),
                                                                     max(hi, self._seq_range[1]))
 
-    def add_batch(self, stamps: list[float], seqs: list[int], positions: list) -> None:
-        """``add`` of states [B] s, [B] seqs, [B][n] rad that ``seen.check_batch`` has just accepted."""
+    def add_batch(self, stamps: list[float], seqs: list[int], positions: np.ndarray) -> None:
+        """``add`` of states [B] s, [B] seqs, (B, n) rad that ``seen.check_batch`` has just accepted."""
         t, positions = list(stamps), np.array(positions, dtype=float)  # a copy: rows of it are kept
         positions.flags.writeable = False
         if (not self._stamps or t[0] >= self._stamps[-1]) and rising(t):
@@ -165,9 +165,9 @@ class JointWindow:
         self._q[self._n] = position
         self._n += 1
 
-    def add_batch(self, stamps: list[float], positions: list) -> None:
-        """``add`` of states [B] s, [B][n] rad in arrival order (lists: the live service takes 1-4 at a time)."""
-        if self._n + len(stamps) > self.capacity or self._q.shape[1] != len(positions[0]):
+    def add_batch(self, stamps: list[float], positions: np.ndarray) -> None:
+        """``add`` of states [B] s, (B, n) rad in arrival order (stamps a list: the live service takes 1-4 at a time)."""
+        if self._n + len(stamps) > self.capacity or self._q.shape[1] != positions.shape[1]:
             for t, q in zip(stamps, positions):
                 self.add(t, q)
             return

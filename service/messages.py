@@ -25,7 +25,6 @@ not by a schema library.
 from __future__ import annotations
 
 import contextvars
-import itertools
 import json
 import logging
 import math
@@ -575,13 +574,13 @@ def _plain_objects(payloads: list[bytes]) -> tuple[list[dict], list[float], list
 _NUMBERS = {float, int}  # the types of JSON numbers as orjson decodes them (bool is refused apart)
 
 
-def joint_states_fast(payloads: list[bytes]) -> tuple[list[float], list[int], list[list[float]]] | None:
-    """Many plainly valid, unnamed joint states at once: ``(stamps [B] s, seqs [B], positions [B][n] rad)``.
+def joint_states_fast(payloads: list[bytes]) -> tuple[list[float], list[int], np.ndarray] | None:
+    """Many plainly valid, unnamed joint states at once: ``(stamps [B] s, seqs [B], positions (B, n) rad)``.
 
     ``None`` when any one of them is not plainly valid: the caller then parses each (``parse``), with its
     precise error. Whatever this accepts, ``parse`` accepts with the same values (it is only stricter): at
     5x real time a joint state one at a time cost the live service's worker ~60 us, most of its time.
-    Angles may be ints (JSON numbers); whoever stores them converts to float.
+    The angles become one array (what the caller stores, and checks against the limits) by one numpy call.
     """
     plain = _plain_objects(payloads)
     if plain is None:
@@ -594,14 +593,13 @@ def joint_states_fast(payloads: list[bytes]) -> tuple[list[float], list[int], li
     n = len(rows[0]) if type(rows[0]) is list else 0
     if not 0 < n <= MAX_JOINTS or set(map(type, rows)) != {list} or set(map(len, rows)) != {n}:
         return None  # not lists, ragged
-    if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBERS:
-        return None  # nested, null
-    try:  # 1e999 parses as inf; two finite angles whose sum overflows only send the batch one at a time
-        if not math.isfinite(sum(itertools.chain.from_iterable(rows))):
-            return None
-    except OverflowError:  # an integer angle beyond any float
+    try:
+        positions = np.array(rows, dtype=float)
+    except (TypeError, ValueError, OverflowError):  # nested
         return None
-    return stamps, seqs, rows
+    if positions.ndim != 2 or not np.isfinite(positions).all():  # null is NaN; 1e999 parses as inf
+        return None
+    return stamps, seqs, positions
 
 
 def line_detections_fast(payloads: list[bytes]) -> tuple[list[float], list[int], np.ndarray, np.ndarray] | None:

@@ -120,10 +120,11 @@ class RobotClock:
         if isinstance(msg, JointState):
             self.stamp, self._refused = float(msg.stamp), None
 
-    def check_joint_batch(self, stamps: list[float], positions: list[list[float]], setup: Setup | None) -> bool:
-        """``check`` of unnamed joint states [B] s, [B][n] rad, each as if the one before was accepted, all at
+    def check_joint_batch(self, stamps: list[float], positions: np.ndarray, setup: Setup | None) -> bool:
+        """``check`` of unnamed joint states [B] s, (B, n) rad, each as if the one before was accepted, all at
         once: ``True`` when every one passes (then call ``accepted_batch``), ``False`` when any would not (the
-        caller checks each, for its precise error). Changes nothing. Plain Python (``messages._plain_objects``)."""
+        caller checks each, for its precise error). Changes nothing. The stamps in plain Python: the live
+        service checks 1-4 at a time, where each numpy call on so small an array costs more than the loop."""
         if self._refused is not None:
             return False  # the reset rule above: rare, one at a time
         ref = stamps[0] if self.stamp is None else self.stamp
@@ -133,14 +134,8 @@ class RobotClock:
                 return False
         lim = _limits(setup)
         if lim is None:
-            return -DEFAULT_JOINT_LIMIT <= min(map(min, positions)) and max(map(max, positions)) <= DEFAULT_JOINT_LIMIT
-        lower, upper = lim
-        if len(positions[0]) != len(lower):
-            return False
-        for column, a, b in zip(zip(*positions), lower, upper):  # per joint: 2n C calls, not n x B comparisons
-            if min(column) < a or max(column) > b:
-                return False
-        return True
+            return -DEFAULT_JOINT_LIMIT <= positions.min() and positions.max() <= DEFAULT_JOINT_LIMIT
+        return positions.shape[1] == len(lim[0]) and not ((positions < lim[0]) | (positions > lim[1])).any()
 
     def accepted_batch(self, stamps: list[float]) -> None:
         """``accepted`` of joint states stamped ``stamps`` [B] s, in order."""
@@ -148,13 +143,13 @@ class RobotClock:
 
 
 def accept_joint_batch(payloads: list[bytes], setup: Setup | None, n_joints: int | None, clock: RobotClock,
-                       seen) -> tuple[list[float], list[int], list[list[float]]] | None:
+                       seen) -> tuple[list[float], list[int], np.ndarray] | None:
     """Parse, check and take unnamed joint states in order, all at once: ``(stamps, seqs, positions)`` when
     every one is plainly valid (``messages.joint_states_fast``), ``n_joints`` long (None: any), plausible
     (``clock.check_joint_batch``) and new (``seen``, a ``SeqWindow``: ``check_batch``); then the clock and
     ``seen`` have taken them. ``None`` changes nothing: the caller checks each, for its own verdict."""
     parsed = joint_states_fast(payloads)
-    if (parsed is None or n_joints not in (None, len(parsed[2][0]))
+    if (parsed is None or n_joints not in (None, parsed[2].shape[1])
             or not clock.check_joint_batch(parsed[0], parsed[2], setup) or not seen.check_batch(parsed[1], parsed[0])):
         return None
     clock.accepted_batch(parsed[0])

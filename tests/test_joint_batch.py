@@ -74,7 +74,7 @@ def test_the_clock_and_limits_batch_says_yes_only_when_each_would_pass(case):
             with pytest.raises(MessageError):
                 c.check(parse("joint_states", _payload(100.0 + 2 * STAMP_WINDOW, 1)), None)
     each = _one_at_a_time_clock(reference, stamps, positions)
-    together = clock.check_joint_batch(stamps.tolist(), positions.tolist(), None)
+    together = clock.check_joint_batch(stamps.tolist(), positions, None)
     assert together == all(each) or case == "reset"
     assert together == (case == "plain")  # "reset": all would pass, but the batch leaves the rule to each
     if together:
@@ -102,8 +102,8 @@ def test_the_setups_joint_limits_batch_refuses_what_one_at_a_time_refuses(bad_jo
             each.append(True)
         except MessageError:
             each.append(False)
-    assert RobotClock().check_joint_batch(stamps, positions.tolist(), setup) == all(each) == (bad_joint is None)
-    assert not RobotClock().check_joint_batch(stamps, positions[:, :5].tolist(), setup)  # five angles: not this robot
+    assert RobotClock().check_joint_batch(stamps, positions, setup) == all(each) == (bad_joint is None)
+    assert not RobotClock().check_joint_batch(stamps, positions[:, :5], setup)  # five angles: not this robot
 
 
 def test_the_seq_batch_remembers_what_one_at_a_time_would_and_refuses_anything_else():
@@ -124,8 +124,8 @@ def test_a_batch_enters_the_live_window_as_states_one_at_a_time_would():
     stamps, positions = np.sort(rng.uniform(0, 1, 30)), rng.normal(size=(30, 6))
     stamps[[5, 6]] = stamps[[6, 5]]  # one late state
     a, b = JointWindow(capacity=40), JointWindow(capacity=40)
-    a.add_batch(stamps[:20].tolist(), positions[:20].tolist())
-    a.add_batch(stamps[20:].tolist(), positions[20:].tolist())  # past the capacity: the window halves as one at a time does
+    a.add_batch(stamps[:20].tolist(), positions[:20])
+    a.add_batch(stamps[20:].tolist(), positions[20:])  # past the capacity: the window halves as one at a time does
     for t, q in zip(stamps, positions):
         b.add(t, q)
     for x, y in zip(a.around(0.0, 1.0, margin=0), b.around(0.0, 1.0, margin=0)):
