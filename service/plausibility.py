@@ -129,13 +129,14 @@ class RobotClock:
             return False  # the reset rule above: rare, one at a time
         ref = stamps[0] if self.stamp is None else self.stamp
         lo, hi = min(stamps), max(stamps)
-        if max(hi, ref) - min(lo, ref) > STAMP_WINDOW:  # then no step need be: each one checked
+        # All within one window of each other: no step between two can exceed it. Else each step is checked.
+        if max(hi, ref) - min(lo, ref) > STAMP_WINDOW:
             if any(abs(b - a) > STAMP_WINDOW for a, b in zip([ref, *stamps], stamps)):
                 return False
         lim = _limits(setup)
         if lim is None:
-            return -DEFAULT_JOINT_LIMIT <= positions.min() and positions.max() <= DEFAULT_JOINT_LIMIT
-        return positions.shape[1] == len(lim[0]) and not ((positions < lim[0]) | (positions > lim[1])).any()
+            return bool(-DEFAULT_JOINT_LIMIT <= positions.min() and positions.max() <= DEFAULT_JOINT_LIMIT)
+        return positions.shape[1] == len(lim[0]) and not bool(((positions < lim[0]) | (positions > lim[1])).any())
 
     def accepted_batch(self, stamps: list[float]) -> None:
         """``accepted`` of joint states stamped ``stamps`` [B] s, in order."""
