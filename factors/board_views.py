@@ -22,10 +22,10 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from eyesync.factors.board_factor import skew_rows
 from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.kinematics import Robot
+from eyesync.factors.line_factor import adjoint
 from eyesync.factors.robot_pose_factor import _log_between
 from eyesync.factors.robust import sqrt_weights
 
@@ -93,15 +93,6 @@ def corners_batch(R: np.ndarray, t: np.ndarray, bounds: np.ndarray, p_target: np
     return e, J, J_theta
 
 
-def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """GTSAM's ``Pose3.AdjointMap`` (6, 6) per pose, ``[w, v]`` order: ``[[R, 0], [[t]x R, R]]``; R (V, 3, 3), t (V, 3)."""
-    A = np.zeros((len(R), 6, 6))
-    A[:, :3, :3] = R
-    A[:, 3:, 3:] = R
-    A[:, 3:, :3] = skew_rows(t) @ R
-    return A
-
-
 class BoardViews:
     """The corners of the static views of one graph, evaluated together at one linearization point.
 
@@ -149,10 +140,12 @@ class BoardViews:
             # GTSAM's chain rule, its Jacobians written out: T_camera_target = between(compose(T_bf, X), T_bt),
             # d/d T_base_camera = -Ad(T_camera_target^-1), d T_base_camera / d T_bf = Ad(X^-1); identity for
             # X and T_base_target.
-            Rt = np.swapaxes(R, 1, 2)
-            H_ct_bc = -adjoint(Rt, -np.einsum("vij,vj->vi", Rt, t))
-            X_inv = X.inverse().matrix()
-            H_bc_bf = adjoint(X_inv[None, :3, :3], X_inv[None, :3, 3])[0]
+            M_inv = np.zeros_like(M)  # T_target_camera per view
+            M_inv[:, :3, :3] = np.swapaxes(R, 1, 2)
+            M_inv[:, :3, 3] = -np.einsum("vji,vj->vi", R, t)
+            M_inv[:, 3, 3] = 1.0
+            H_ct_bc = -adjoint(M_inv)
+            H_bc_bf = adjoint(X.inverse().matrix())
             self._H = []
             for j, r in enumerate(rows):
                 J_X = J_ct[r] @ H_ct_bc[j]
