@@ -17,6 +17,7 @@ arithmetic, but it passes through the inverse of the whole ill-conditioned syste
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -70,6 +71,7 @@ def _not_pd(A: np.ndarray, names, what: str, raw: np.ndarray | None = None) -> N
     return NotPositiveDefinite(f"{what}: the system is not positive definite; undetermined: {', '.join(free)}", free)
 
 
+@functools.cache
 def _lapack_calls():
     """scipy's LAPACK routines ``(dpotrf, dpotrs, dtrtrs)``, called direct: scipy.linalg's wrappers cost ~10-15 us a
     call, 3-4x the factorization of the live system (n ~ 40-60) at every published estimate. Imported at

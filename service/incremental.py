@@ -294,7 +294,7 @@ class IncrementalLine:
         if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
             return FrameFold(len(dets))
         system = self._system
-        system.joints, system.images = joints, None
+        system.joints = joints  # (its images were cleared after the last fold: ``fold``)
         system.refresh_noise()
         theta = st.theta if st.theta is not None else a.theta
         pts = line_points_at(dets, system, st.X, st.dt, st.c, theta, a.skew, a.outlier_px)
