@@ -19,7 +19,7 @@ import numpy as np
 
 from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.robust import sqrt_weights
+from eyesync.factors.robust import robust_scaling, scale_jacobians
 
 
 def skew_rows(p: np.ndarray) -> np.ndarray:
@@ -76,7 +76,7 @@ def board_residual(
     skew : float
         ``K[0, 1]``, held fixed.
     pixel_sigma, robust, robust_k
-        Only used for the per-point robust weights (``factors.robust``).
+        Only used for the per-point robust kernel (``factors.robust.robust_scaling``).
     compiled : bool
         The corners by ``factors.kernels.board.board_points`` (one call instead of ~70 numpy calls);
         ``False``: ``factors.camera.project`` and numpy, the reference.
@@ -100,20 +100,20 @@ def board_residual(
     p_safe = np.where(front[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
     pred, d_uv_d_p, d_uv_d_theta = project(theta, skew, p_safe, jacobians)
     err = pred - uv
-    r = np.linalg.norm(err, axis=1) / pixel_sigma
-    w = sqrt_weights(r, robust, robust_k) * front
-    e = (err * w[:, None]).ravel()
+    g, h = robust_scaling(np.linalg.norm(err, axis=1) / pixel_sigma, robust, robust_k)
+    g, h = g * front, h * front
+    e = (err * g[:, None]).ravel()
     if not jacobians:
         return e, None
     n = len(uv)
-    d_uv_d_xi = np.einsum("nij,njk->nik", d_uv_d_p, D_pose) * w[:, None, None]  # (N, 2, 6)
+    d_uv_d_xi = scale_jacobians(np.einsum("nij,njk->nik", d_uv_d_p, D_pose), err, g, h)  # (N, 2, 6)
     J_ct = d_uv_d_xi.reshape(2 * n, 6)
     J_bc = J_ct @ H_ct_bc
     H = {
         "X": J_bc @ H_bc_X,
         "T_base_flange": J_bc @ H_bc_bf,
         "T_base_target": J_ct @ H_ct_bt,
-        "theta": (d_uv_d_theta * w[:, None, None]).reshape(2 * n, -1),
+        "theta": scale_jacobians(d_uv_d_theta, err, g, h).reshape(2 * n, -1),
     }
     return e, H
 

@@ -44,13 +44,14 @@ def hand_eye_crb(spec: ProblemSpec, views: list[BoardView], T_flange_camera: np.
     truth = gtsam.Values()
     truth.insert(X_KEY, gtsam.Pose3(T_flange_camera))
     truth.insert(TARGET_KEY, gtsam.Pose3(T_base_target))
-    for i, T in enumerate(T_base_flange):
-        truth.insert(flange_key(i), gtsam.Pose3(T))
+    c = None
     if problem.values.exists(OFFSETS_KEY):
         c = np.zeros(len(problem.kinematic_params))
         if dh_corrections is not None:
             c = np.asarray(dh_corrections)[list(problem.kinematic_params)]
         truth.insert(OFFSETS_KEY, c)
+    for i, xi in enumerate(problem.flanges.offsets_of(T_base_flange[:len(views)], c)):  # FK(q; c) Exp(xi) = truth
+        truth.insert(flange_key(i), xi)
     if problem.values.exists(DT_KEY):
         truth.insert(DT_KEY, np.array([time_offset]))
     if problem.values.exists(INTRINSICS_KEY):

@@ -20,7 +20,7 @@ from eyesync.factors.board_factor import board_residual
 from eyesync.factors.errors import EyesyncError
 from eyesync.service.estimate import make_estimate
 from eyesync.service.graph import (COEF_KEY, DT_KEY, INTRINSICS_KEY, OFFSETS_KEY, TARGET_KEY, X_KEY, BoardView, MovingView,
-                           ProblemSpec, build_board_problem, flange_key)
+                           ProblemSpec, build_board_problem, flange_poses)
 from eyesync.service.joint_buffer import JointBuffer, SeqWindow
 from eyesync.service.messages import (JointState, LineDetection, MessageError, RejectionCounter, Setup, TargetDetection,
                               accept_setup, check_seq, joint_state_in_robot_order, parse)
@@ -553,9 +553,9 @@ class Estimator:
             graph.add(summary.factor())
         at = gtsam.Values(values)
         at.insert(OFFSETS_KEY, c)
-        for key in board_problem.values.keys():  # flange-pose variables of the board views, same keys
+        for key in board_problem.values.keys():  # the board views' joint-noise variables, same keys
             if not at.exists(key):
-                at.insert(key, board_problem.values.atPose3(key))
+                at.insert(key, board_problem.values.atVector(key))
         return consider_covariance(graph, [block], at, OFFSETS_KEY, cov_c)
 
 
@@ -658,8 +658,8 @@ def reprojection_residuals(spec: ProblemSpec, views: list[BoardView], values: gt
     """Corner residuals (N_i, 2) px of each view at ``values``, without robust weights."""
     theta = values.atVector(INTRINSICS_KEY) if values.exists(INTRINSICS_KEY) else spec.camera.theta
     X, T_bt = values.atPose3(X_KEY), values.atPose3(TARGET_KEY)
-    return [board_residual(v.corners, v.object_points, X, values.atPose3(flange_key(i)), T_bt, theta,
-                           spec.camera.skew)[0].reshape(-1, 2) for i, v in enumerate(views)]
+    return [board_residual(v.corners, v.object_points, X, T_bf, T_bt, theta, spec.camera.skew)[0].reshape(-1, 2)
+            for v, T_bf in zip(views, flange_poses(spec, views, values))]
 
 
 def reprojection_rms(spec: ProblemSpec, views: list[BoardView], values: gtsam.Values) -> float | None:

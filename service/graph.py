@@ -6,7 +6,8 @@ Variables (GTSAM symbols):
 - ``t0``  T_base_target (Pose3)
 - ``k0``  intrinsics theta (Vector, only when the Setup gives camera sigmas)
 - ``o0``  corrections of the identifiable DH parameters (Vector, m and rad; ``Problem.kinematic_params``)
-- ``f<i>`` T_base_flange of static view i (Pose3)
+- ``f<i>`` joint noise of static view i: ``T_base_flange = FK(q_i; corrections) Exp(f<i>)`` (Vector6,
+  ``factors.board_views.FlangeOffsets``)
 - ``s0``  dt (s), when images were taken while moving; ``s1``, ``s2``, ``w0``: see ``service/line_problem.py``
 """
 
@@ -17,13 +18,12 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from eyesync.factors.board_views import BoardViews, FlangePoses
+from eyesync.factors.board_views import BoardViews, FlangeOffsets
 from eyesync.factors.camera import Camera
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.initialisation import board_pose_in_base, board_pose_pnp, hand_eye_opencv
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.moving_board_factor import moving_board_factor
-from eyesync.factors.robot_pose_factor import robot_pose_factor
 
 X_KEY = gtsam.symbol("x", 0)
 TARGET_KEY = gtsam.symbol("t", 0)
@@ -54,6 +54,16 @@ def candidate_params(robot: Robot, mode: str) -> tuple[int, ...]:
 
 def flange_key(i: int) -> int:
     return gtsam.symbol("f", i)
+
+
+def flange_poses(spec: "ProblemSpec", views: list["BoardView"], values: gtsam.Values) -> list[gtsam.Pose3]:
+    """``T_base_flange`` of each static view at ``values``: FK with the corrections ``values`` holds (in
+    ``kinematic_params(spec)``'s layout), offset by the view's ``f<i>``."""
+    params = kinematic_params(spec) if values.exists(OFFSETS_KEY) else ()
+    q = np.array([v.q for v in views]) if views else np.zeros((0, spec.robot.n_joints))
+    flanges = FlangeOffsets(spec.robot, q, spec.joint_sigma, [flange_key(i) for i in range(len(views))],
+                            OFFSETS_KEY if params else None, params)
+    return flanges.poses(values)
 
 
 @dataclass
@@ -109,6 +119,7 @@ class Problem:
     prior_sigmas: dict = field(default_factory=dict)  # key -> (dim,) prior 1-sigma, for observability checks
     n_views: int = 0
     kinematic_params: tuple[int, ...] = ()  # DH indices of the entries of OFFSETS_KEY
+    flanges: FlangeOffsets | None = None  # the static views' FK and joint-noise variables f<i>
 
 
 def kinematic_params(spec: ProblemSpec) -> tuple[int, ...]:
@@ -194,7 +205,7 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[
     prior_sigmas: dict[int, np.ndarray] = {}
 
     start = start or board_start(spec, views, moving)
-    X0, T_bf0 = start.X0, start.T_base_flange0
+    X0 = start.X0
     values.insert(X_KEY, gtsam.Pose3(X0))
     if all_views:
         values.insert(TARGET_KEY, gtsam.Pose3(start.T_base_target0))
@@ -240,18 +251,16 @@ def build_board_problem(spec: ProblemSpec, views: list[BoardView], moving: list[
                 joint_sigma=spec.joint_sigma, dt0=dt0, c0=c0, X0=X_init, T_base_target0=T_bt_init,
                 robust=spec.robust, robust_k=spec.robust_k))
     keys = [flange_key(i) for i in range(len(views))]
-    for k, T0 in zip(keys, T_bf0):
-        values.insert(k, gtsam.Pose3(T0))
-    # The static views evaluated together (factors/board_views.py: numpy over every view at once, no numba
-    # kernel); a robot that is not a DH chain (URDF) keeps the per-view flange-pose factors.
+    for k in keys:  # FK at the Setup's robot, as board_start's T_base_flange0
+        values.insert(k, np.zeros(6))
+    q = np.array([v.q for v in views]) if views else np.zeros((0, spec.robot.n_joints))
+    flanges = FlangeOffsets(spec.robot, q, spec.joint_sigma, keys, key_off, params)
+    # The static views evaluated together (factors/board_views.py: numpy over every view at once, no numba kernel)
     corners = BoardViews([v.corners for v in views], [v.object_points for v in views], key_X=X_KEY,
-                         key_T_base_target=TARGET_KEY, flange_keys=keys, pixel_sigma=spec.pixel_sigma,
+                         key_T_base_target=TARGET_KEY, flanges=flanges, pixel_sigma=spec.pixel_sigma,
                          theta=spec.camera.theta, skew=spec.camera.skew, key_theta=key_theta, robust=spec.robust,
                          robust_k=spec.robust_k)
-    poses = (FlangePoses(spec.robot, np.array([v.q for v in views]), spec.joint_sigma, keys, key_off, params)
-             if isinstance(spec.robot, Robot) and views else None)
-    for i, v in enumerate(views):
-        graph.add(poses.factor(i) if poses is not None
-                  else robot_pose_factor(spec.robot, v.q, spec.joint_sigma, keys[i], key_off, params))
+    for i in range(len(views)):
+        graph.add(flanges.prior(i))
         graph.add(corners.factor(i))
-    return Problem(graph, values, prior_sigmas, len(views), params)
+    return Problem(graph, values, prior_sigmas, len(views), params, flanges)

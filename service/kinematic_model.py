@@ -91,6 +91,23 @@ def copy_values(dst: gtsam.Values, src: gtsam.Values) -> None:
             dst.update(key, src.atVector(key))
 
 
+def _on_gauge(fit: BoardFit, selected: tuple[int, ...]) -> tuple[gtsam.Values, np.ndarray | None]:
+    """The start of the chosen set's solve: the all-candidates fit with the left-out corrections at the gauge (0).
+
+    Every other unknown moves to its posterior mean given that (``DenseMarginals.conditional_shift``): each
+    view's flange follows FK through its joint noise, held ~1000x tighter than the images hold it, so
+    with the left-out corrections merely zeroed the solve began at an error of 5e4-6e4 against a final
+    ~3600 (offsets) and ~930 (dh) and took 10 and 9 LM steps; from the conditional mean it takes 2 (20 views).
+    Returns the start and the chosen corrections (``OFFSETS_KEY``'s new layout), or none when none is chosen.
+    """
+    c = fit.values.atVector(OFFSETS_KEY)
+    left_out = np.setdiff1d(np.arange(len(c)), np.asarray(selected, dtype=np.intp))
+    start = fit.values
+    if len(left_out):
+        start = fit.values.retract(fit.marginals.conditional_shift(OFFSETS_KEY, left_out, -c[left_out]))
+    return start, (start.atVector(OFFSETS_KEY)[list(selected)] if selected else None)
+
+
 def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_information: float,
                start: BoardStart | None = None) -> BoardFit:
     """One kinematic model: every candidate under its prior, then the identifiable set alone.
@@ -98,9 +115,9 @@ def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_in
     ``start``: ``graph.board_start`` of these views, shared by every problem built for them."""
     spec = dataclasses.replace(spec, kinematics=mode, params=None)
     cand = kinematic_params(spec)
-    # With every candidate free, LM crawls along the directions only the priors hold (57 iterations, 2.3 s
-    # for 20 views and 24 DH parameters): a few steps near the optimum give the covariance the choice needs,
-    # and the identifiable set alone is then solved to convergence.
+    # A few steps near the optimum give the covariance the choice needs, and the identifiable set alone is
+    # then solved to convergence. (With the robust rows reporting w s^2 / 2 instead of the kernel's cost,
+    # LM crawled here: 57 iterations, 2.3 s for 20 views and 24 DH parameters; now 5-7 steps.)
     fit = _solve(dataclasses.replace(spec, params=cand), views, moving, joints, warm,
                  max_iterations=CANDIDATE_ITERATIONS if cand else 100, start=start)
     if not cand:
@@ -116,10 +133,8 @@ def _fit_model(spec: ProblemSpec, mode: str, views, moving, joints, warm, min_in
     gauge = dict(ident.gauge)
     gauge.update({name: "declared exact by robot.kinematic_sigma (0)" for name in not_candidates})
     if chosen != cand or not fit.info.converged:
-        # From the all-candidates fit's corrections of the chosen set: restarted at zero, the solve began
-        # at an error of 1e8 (offsets: 13 LM steps, 3 from there).
-        c0 = fit.values.atVector(OFFSETS_KEY)[list(ident.selected)] if chosen else None
-        fit = _solve(dataclasses.replace(spec, params=chosen), views, moving, joints, fit.values, corrections=c0,
+        warm, c0 = _on_gauge(fit, ident.selected)
+        fit = _solve(dataclasses.replace(spec, params=chosen), views, moving, joints, warm, corrections=c0,
                      start=start)
     fit.model = {"kind": mode if chosen else "fixed", "fitted": [names[i] for i in chosen], "gauge": gauge}
     fit.names = ident.names

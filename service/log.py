@@ -34,7 +34,6 @@ from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.summary import Summary
-from mcap.writer import CompressionType, Writer
 
 from eyesync.factors.errors import EyesyncError
 from eyesync.service.foxglove import CHANNELS as FOXGLOVE_CHANNELS
@@ -129,6 +128,9 @@ class LogWriter:
             raise LogError(f"{self.path}: exists already, not overwritten") from None
         except OSError as e:
             raise LogError(f"{self.path}: cannot create log ({e.strerror})") from None
+        # mcap.writer loads importlib.metadata (~25 ms of a 0.6-s ``eyesync solve``, which writes no log)
+        from mcap.writer import CompressionType, Writer
+
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="eyesync")
         self._closed = False

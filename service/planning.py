@@ -269,9 +269,8 @@ def planning_state(spec: ProblemSpec, views: list[BoardView] = (), T_base_target
         values.insert(INTRINSICS_KEY, theta)
     if OFFSETS_KEY in shared_keys:
         values.insert(OFFSETS_KEY, c)
-    robot = corrected_robot(spec.robot, params, c)
-    for i, v in enumerate(views):
-        values.insert(flange_key(i), gtsam.Pose3(robot.fk(v.q)))
+    for i in range(len(views)):  # each flange at FK with the current corrections
+        values.insert(flange_key(i), np.zeros(6))
     graph = gtsam.NonlinearFactorGraph(problem.graph)
     # A weak prior on the board pose: with no views, its information is otherwise singular.
     graph.add(gtsam.PriorFactorPose3(TARGET_KEY, gtsam.Pose3(T_bt), gtsam.noiseModel.Isotropic.Sigma(6, _WEAK_TARGET_SIGMA)))

@@ -1,9 +1,11 @@
 """The static views evaluated together (factors/board_views.py) against the per-view factors, to 1e-10.
 
-Each factor of ``BoardViews`` / ``FlangePoses`` must give what ``board_factor`` / ``robot_pose_factor`` give
-at the same values (errors, whitened Jacobians, noise), whichever factor GTSAM evaluates first and
-however the values move between two evaluations; and ``eyesync solve`` of a board log must not load
-numba, scipy.spatial or zenoh (a process's start is most of what a user waits for).
+Each factor of ``BoardViews`` must give what ``board_factor`` gives at the flange pose its joint-noise
+variable puts the flange at, ``FK(q; c) Exp(xi)`` (errors and noise), whichever factor GTSAM evaluates
+first and however the values move between two evaluations; its Jacobians (also w.r.t. ``xi`` and the
+corrections) are checked numerically. ``FlangeOffsets``' prior is ``robot_pose_factor``'s Gaussian: the
+same residual (``xi`` itself) and covariance. And ``eyesync solve`` of a board log must not load numba,
+scipy.spatial or zenoh (a process's start is most of what a user waits for).
 """
 
 import json
@@ -17,13 +19,14 @@ import pytest
 from jacobians import assert_jacobians_match
 
 from eyesync.factors.board_factor import board_factor
-from eyesync.factors.board_views import BoardViews, FlangePoses
+from eyesync.factors.board_views import BoardViews, FlangeOffsets
 from eyesync.factors.kinematics import KR6_R900_TABLE2
-from eyesync.factors.robot_pose_factor import robot_pose_factor
+from eyesync.factors.robot_pose_factor import corrected_robot, robot_pose_factor
 from eyesync.factors.robots import PANDA
 
 X_KEY, BT_KEY, THETA_KEY, C_KEY = 1, 2, 3, 4
 FLANGE = [10, 11, 12, 13]
+REF_FLANGE = [20, 21, 22, 23]  # the per-view factors' T_base_flange (Pose3)
 
 
 def assert_close(a, b):
@@ -35,23 +38,27 @@ def _pose(rng, rot, trans) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3.Expmap(rng.uniform(-rot, rot, 3)), rng.uniform(-trans, trans, 3))
 
 
-def _scene(rng, robot, n_c):
-    """Four views of one board (20-30 corners each, two of view 1 behind the camera), noisy detections."""
+def _scene(rng, robot, params):
+    """Four views of one board (20-30 corners each, two of view 1 behind the camera), noisy detections.
+
+    Returns the joints, detections, board points, nominal intrinsics, the values of ``BoardViews``' keys
+    (``xi`` of a few mrad and mm) and the ``FlangeOffsets`` of the scene."""
     X = _pose(rng, 0.3, 0.1)
-    q = rng.uniform(-1.5, 1.5, (len(FLANGE), robot.n_joints))  # the flange-pose factors' joints
-    T_bt = _pose(rng, np.pi, 1.0)
-    # each view sees the board from 0.4-0.8 m in front (T_base_flange = T_base_target T_camera_target^-1 X^-1)
-    T_bf = [T_bt.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.uniform(-0.3, 0.3, 3)),
-                                     [rng.uniform(-0.05, 0.05), 0.0, rng.uniform(0.4, 0.8)]).inverse()).compose(
-            X.inverse()) for _ in FLANGE]
+    q = rng.uniform(-1.5, 1.5, (len(FLANGE), robot.n_joints))
+    c = rng.normal(0, 1e-3, len(params))
+    xi = rng.normal(0, 3e-3, (len(FLANGE), 6))
+    T_bf = [gtsam.Pose3(T).compose(gtsam.Pose3.Expmap(x))
+            for T, x in zip(corrected_robot(robot, params, c).fk_batch(q), xi)]
+    # the board 0.4-0.8 m in front of each camera (T_base_target = T_base_flange X T_camera_target)
+    T_bt = T_bf[0].compose(X).compose(gtsam.Pose3(gtsam.Rot3(), [0.0, 0.0, 0.6]))
     uv, p_t = [], []
     for i, T in enumerate(T_bf):
         n = int(rng.integers(20, 31))
         p = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), np.zeros(n)])
-        if i == 1:
-            p[:2, 2] = -50.0  # behind the camera: no weight
         M = T.compose(X).between(T_bt).matrix()
         pc = p @ M[:3, :3].T + M[:3, 3]
+        if i == 1:
+            p[:2, 2] = -50.0 if M[2, 2] > 0 else 50.0  # behind the camera: no weight
         uv.append(600.0 * pc[:, :2] / np.abs(pc[:, 2:]) + 320.0 + rng.normal(0, 2.0, (n, 2)))
         p_t.append(p)
     theta = np.array([600.0, 610.0, 320.0, 240.0, -0.1, 0.02, 1e-3, -1e-3, 0.01])
@@ -59,19 +66,20 @@ def _scene(rng, robot, n_c):
     values.insert(X_KEY, X)
     values.insert(BT_KEY, T_bt)
     values.insert(THETA_KEY, theta + rng.normal(0, 0.5, 9) * [1, 1, 1, 1, 1e-3, 1e-3, 1e-4, 1e-4, 1e-3])
-    values.insert(C_KEY, rng.normal(0, 1e-3, n_c))
-    for k, T in zip(FLANGE, T_bf):
-        values.insert(k, T)
-    return q, uv, p_t, theta, values
+    if params:
+        values.insert(C_KEY, c)
+    for k, x in zip(FLANGE, xi):
+        values.insert(k, x)
+    flanges = FlangeOffsets(robot, q, 1e-4, FLANGE, C_KEY if params else None, params)
+    return q, uv, p_t, theta, values, flanges
 
 
-def _same_factor(f, ref, values):
-    assert list(f.keys()) == list(ref.keys())
-    assert_close(f.unwhitenedError(values), ref.unwhitenedError(values))
-    A, b = f.linearize(values).jacobian()
-    A_ref, b_ref = ref.linearize(values).jacobian()
-    assert_close(A, A_ref)
-    assert_close(b, b_ref)
+def _with_reference_flanges(values, flanges):
+    """``values`` and each view's ``T_base_flange`` under ``REF_FLANGE`` (the per-view factors' keys)."""
+    out = gtsam.Values(values)
+    for k, T in zip(REF_FLANGE, flanges.poses(values)):
+        out.insert(k, T)
+    return out
 
 
 def _moved(values, rng, keys):
@@ -80,54 +88,72 @@ def _moved(values, rng, keys):
         try:
             out.update(k, values.atPose3(k).compose(_pose(rng, 1e-3, 1e-3)))
         except RuntimeError:
-            out.update(k, values.atVector(k) * (1 + 1e-3 * rng.normal(size=values.atVector(k).shape)))
+            out.update(k, values.atVector(k) + 1e-3 * rng.normal(size=values.atVector(k).shape))
     return out
 
 
 @pytest.mark.parametrize("key_theta", [None, THETA_KEY])
 @pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
-def test_board_views_are_the_per_view_factors(key_theta, robust):
-    rng = np.random.default_rng(hash((key_theta, robust)) % 2**32)
-    _, uv, p_t, theta, values = _scene(rng, KR6_R900_TABLE2, 0)
+@pytest.mark.parametrize("with_c", [False, True])
+def test_board_views_are_the_per_view_factors(key_theta, robust, with_c):
+    rng = np.random.default_rng(hash((key_theta, robust, with_c)) % 2**32)
+    params = (1, 2, 6, 11, 15) if with_c else ()
+    _, uv, p_t, theta, values, flanges = _scene(rng, KR6_R900_TABLE2, params)
     skew = 0.7
-    views = BoardViews(uv, p_t, key_X=X_KEY, key_T_base_target=BT_KEY, flange_keys=FLANGE, pixel_sigma=0.5,
+    views = BoardViews(uv, p_t, key_X=X_KEY, key_T_base_target=BT_KEY, flanges=flanges, pixel_sigma=0.5,
                        theta=theta, skew=skew, key_theta=key_theta, robust=robust, robust_k=3.0)
     refs = [board_factor(u, p, X_KEY, k, BT_KEY, 0.5, theta, skew, key_theta, robust, 3.0)
-            for u, p, k in zip(uv, p_t, FLANGE)]
+            for u, p, k in zip(uv, p_t, REF_FLANGE)]
     factors = [views.factor(i) for i in range(len(FLANGE))]
-    # The factors in another order than built, at values that move one pose, then every variable
-    for at in (values, _moved(values, rng, [FLANGE[2]]), _moved(values, rng, [X_KEY, BT_KEY, THETA_KEY])):
+    # The factors in another order than built, at values that move one view's xi, the corrections, then
+    # every variable: the same errors as the per-view factors at the same flange poses, and the same
+    # linearization as a fresh batch (nothing left from the last evaluation)
+    moves = [[FLANGE[2]], [C_KEY] if with_c else [FLANGE[0]], [X_KEY, BT_KEY, THETA_KEY] + FLANGE]
+    for at in [values] + [_moved(values, rng, keys) for keys in moves]:
+        ref_at = _with_reference_flanges(at, flanges)
+        fresh = BoardViews(uv, p_t, key_X=X_KEY, key_T_base_target=BT_KEY, flanges=FlangeOffsets(
+            flanges.robot, flanges.q, 1e-4, FLANGE, flanges.key_corrections, params), pixel_sigma=0.5, theta=theta,
+            skew=skew, key_theta=key_theta, robust=robust, robust_k=3.0)
         for i in (2, 0, 3, 1):
-            _same_factor(factors[i], refs[i], at)
+            assert_close(factors[i].unwhitenedError(at), refs[i].unwhitenedError(ref_at))
             assert factors[i].noiseModel().equals(refs[i].noiseModel(), 0.0)
+            A, b = factors[i].linearize(at).jacobian()
+            A_new, b_new = fresh.factor(i).linearize(at).jacobian()
+            assert_close(A, A_new)
+            assert_close(b, b_new)
     assert np.count_nonzero(factors[1].unwhitenedError(values) == 0.0) >= 4  # the corners behind the camera
 
 
-def test_board_views_jacobians():
-    rng = np.random.default_rng(5)
-    _, uv, p_t, theta, values = _scene(rng, KR6_R900_TABLE2, 0)
-    views = BoardViews(uv, p_t, key_X=X_KEY, key_T_base_target=BT_KEY, flange_keys=FLANGE, pixel_sigma=0.5,
-                       theta=theta, skew=0.3, key_theta=THETA_KEY)
+@pytest.mark.parametrize("robot", [KR6_R900_TABLE2, PANDA], ids=["kr6_table2", "panda_modified"])
+@pytest.mark.parametrize("with_c", [False, True])
+def test_board_views_jacobians(robot, with_c):
+    rng = np.random.default_rng(5 + with_c)
+    params = tuple(range(1, robot.n_params, 3)) if with_c else ()
+    _, uv, p_t, theta, values, flanges = _scene(rng, robot, params)
+    views = BoardViews(uv, p_t, key_X=X_KEY, key_T_base_target=BT_KEY, flanges=flanges, pixel_sigma=0.5,
+                       theta=theta, skew=0.3, key_theta=THETA_KEY, robust="huber")
     for i in (1, 3):
         assert_jacobians_match(views.factor(i), values)
 
 
 @pytest.mark.parametrize("robot", [KR6_R900_TABLE2, PANDA], ids=["kr6_table2", "panda_modified"])
 @pytest.mark.parametrize("with_c", [False, True])
-def test_flange_poses_are_the_per_view_factors(robot, with_c):
+def test_flange_offsets_are_the_robot_pose_factors_gaussian(robot, with_c):
+    """``xi``'s prior is ``Log(FK(q; c)^-1 T_base_flange)`` under the pose factor's covariance: one model."""
     rng = np.random.default_rng(7 + with_c)
-    params = tuple(range(1, robot.n_params, 2))
-    q, _, _, _, values = _scene(rng, robot, len(params))
+    params = tuple(range(1, robot.n_params, 2)) if with_c else ()
+    q, _, _, _, values, flanges = _scene(rng, robot, params)
+    at = _with_reference_flanges(values, flanges)
     key_c = C_KEY if with_c else None
-    poses = FlangePoses(robot, q, 1e-4, FLANGE, key_c, params)
-    refs = [robot_pose_factor(robot, qi, 1e-4, k, key_c, params) for qi, k in zip(q, FLANGE)]
-    factors = [poses.factor(i) for i in range(len(FLANGE))]
-    for at in (values, _moved(values, rng, [C_KEY]), _moved(values, rng, [FLANGE[0], FLANGE[3]])):
-        for i in (3, 1, 0, 2):
-            _same_factor(factors[i], refs[i], at)
-            np.testing.assert_allclose(factors[i].noiseModel().covariance(), refs[i].noiseModel().covariance(),
-                                       rtol=1e-10, atol=1e-24)
-    assert_jacobians_match(factors[2], values)
+    for i, (qi, k, kr) in enumerate(zip(q, FLANGE, REF_FLANGE)):
+        ref = robot_pose_factor(robot, qi, 1e-4, kr, key_c, params)
+        prior = flanges.prior(i)
+        assert_close(prior.unwhitenedError(values), ref.unwhitenedError(at))
+        np.testing.assert_allclose(prior.noiseModel().covariance(), ref.noiseModel().covariance(),
+                                   rtol=1e-10, atol=1e-24)
+    c = values.atVector(C_KEY) if with_c else None
+    for x, x_back in zip([values.atVector(k) for k in FLANGE], flanges.offsets_of([T.matrix() for T in flanges.poses(values)], c)):
+        assert_close(x_back, x)
 
 
 def test_solve_of_a_board_log_loads_no_numba(tmp_path):

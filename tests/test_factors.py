@@ -33,9 +33,12 @@ def _scene(rng, noise=0.5, n=30):
 
 
 @pytest.mark.parametrize("key_theta", [None, 3])
-def test_board_factor_jacobians(key_theta):
-    uv, p_t, values = _scene(np.random.default_rng(0))
-    f = board_factor(uv, p_t, 0, 1, 2, 0.5, THETA, 0.5, key_theta=key_theta)
+@pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
+def test_board_factor_jacobians(key_theta, robust):
+    rng = np.random.default_rng(0)
+    uv, p_t, values = _scene(rng, noise=2.0)  # 4 sigma: most corners beyond the kernel's quadratic part
+    uv[3] += [40.0, -30.0]
+    f = board_factor(uv, p_t, 0, 1, 2, 0.5, THETA, 0.5, key_theta=key_theta, robust=robust)
     assert_jacobians_match(f, values, eps=1e-7)
 
 
@@ -53,10 +56,14 @@ def test_board_factor_robust_downweights_only_the_outlier():
     plain, _ = board_residual(*args, robust="none")
     huber, _ = board_residual(*args, robust="huber", robust_k=3.0)
     cauchy, _ = board_residual(*args, robust="cauchy", robust_k=3.0)
-    r_plain, r_huber, r_cauchy = (np.linalg.norm(e.reshape(-1, 2), axis=1) for e in (plain, huber, cauchy))
+    r_plain, r_huber, r_cauchy = (np.linalg.norm(e.reshape(-1, 2), axis=1) / 0.5 for e in (plain, huber, cauchy))
     inliers = np.arange(len(uv)) != 3
     np.testing.assert_allclose(r_huber[inliers], r_plain[inliers])  # inside 3 sigma: untouched
-    assert r_huber[3] < 0.2 * r_plain[3] and r_cauchy[3] < r_huber[3]
+    # the factor's error is the kernel's cost (what LM judges a step by): rho(s), not w s^2 / 2
+    s = r_plain[3]
+    np.testing.assert_allclose(0.5 * r_huber[3] ** 2, 3.0 * s - 4.5, rtol=1e-12)
+    np.testing.assert_allclose(0.5 * r_cauchy[3] ** 2, 4.5 * np.log1p(s**2 / 9.0), rtol=1e-12)
+    assert r_cauchy[3] < r_huber[3] < 0.3 * s
 
 
 def test_robot_pose_factor_jacobians():

@@ -116,6 +116,36 @@ def test_evidence_prefers_fixed_kinematics_on_an_exact_robot_and_dh_on_a_real_on
     assert "evidence" in model["criterion"] and model["reason"]
 
 
+@pytest.mark.parametrize("mode", ["offsets", "dh"])
+def test_a_model_is_solved_to_the_same_answer_from_another_start(mode):
+    """A fit ends at the minimum of its cost, not at a place its start decides.
+
+    The chosen set's solve starts at the all-candidates fit moved onto the gauge; solved again from the
+    board start (corrections 0), it must end at the same cost and corrections. With the Huber-weighted
+    rows reporting ``w s^2 / 2`` as their error instead of the kernel's cost, the offsets fit of these
+    views ended 1.5 sigma apart in a joint offset from the two starts.
+    """
+    import dataclasses
+
+    from eyesync.service.graph import OFFSETS_KEY
+    from eyesync.service.kinematic_model import _solve, fit_board
+
+    sim, msgs = _sim(BoardScenario(robot="table2", n_views=20, pixel_sigma=0.5, seed=20))
+    est = Estimator()
+    for topic, payload in msgs:
+        assert est.add(topic, payload)
+    spec, views = dataclasses.replace(est.spec(), kinematics=mode), est.board_views()[0]
+    assert spec.robust == "huber"  # the default, whose kernel acts on the corners this misfit leaves
+    fit = fit_board(spec, views)
+    again = _solve(fit.spec, views, (), None, None)
+    assert again.info.converged and fit.info.converged
+    np.testing.assert_allclose(again.problem.graph.error(again.values), fit.problem.graph.error(fit.values),
+                               rtol=1e-6)
+    sigma = np.sqrt(np.diag(fit.marginals.marginalCovariance(OFFSETS_KEY)))
+    diff = again.values.atVector(OFFSETS_KEY) - fit.values.atVector(OFFSETS_KEY)
+    assert np.all(np.abs(diff) < 0.02 * sigma), diff / sigma
+
+
 def test_kinematic_sigma_declares_what_is_fitted():
     sim, msgs = _sim(BoardScenario(robot="table2", n_views=20, pixel_sigma=0.5, seed=5))
     setup = dict(msgs[0][1])

@@ -12,7 +12,7 @@ from numba import njit
 
 from eyesync.factors.kernels.dh import dh_fk_jacobian
 from eyesync.factors.kernels.exposure import smooth_fit
-from eyesync.factors.kernels.line import robust_weight
+from eyesync.factors.kernels.line import robust_gh
 from eyesync.factors.kernels.small import adjoint, matmul, matvec
 
 
@@ -46,9 +46,13 @@ def board_points(R, t, p_target, uv, theta, skew, pixel_sigma, robust, robust_k,
         yd = g * y + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
         eu = fx * xd + skew * yd + cx - uv[n, 0]
         ev = fy * yd + cy - uv[n, 1]
-        w = 0.0
+        # through the robust kernel (factors.robust.robust_scaling): rows g I + h u u^T, u = (eu, ev) / |.|
+        w, h, ou, ov = 0.0, 0.0, 0.0, 0.0
         if front:
-            w = np.sqrt(robust_weight(np.sqrt(eu * eu + ev * ev) / pixel_sigma, robust, robust_k))
+            nrm = np.sqrt(eu * eu + ev * ev)
+            w, h = robust_gh(nrm / pixel_sigma, robust, robust_k)
+            if h != 0.0:
+                ou, ov = eu / nrm, ev / nrm
         e[2 * n] = eu * w
         e[2 * n + 1] = ev * w
         if not jacobians:
@@ -74,20 +78,26 @@ def board_points(R, t, p_target, uv, theta, skew, pixel_sigma, robust, robust_k,
                 c0, c1, c2 = R[0, 0] * pz - R[0, 2] * px, R[1, 0] * pz - R[1, 2] * px, R[2, 0] * pz - R[2, 2] * px
             else:
                 c0, c1, c2 = R[0, 1] * px - R[0, 0] * py, R[1, 1] * px - R[1, 0] * py, R[2, 1] * px - R[2, 0] * py
-            J[2 * n, j] = (a0 * c0 + a1 * c1 + a2 * c2) * w
-            J[2 * n + 1, j] = (b0 * c0 + b1 * c1 + b2 * c2) * w
-            J[2 * n, 3 + j] = (a0 * R[0, j] + a1 * R[1, j] + a2 * R[2, j]) * w
-            J[2 * n + 1, 3 + j] = (b0 * R[0, j] + b1 * R[1, j] + b2 * R[2, j]) * w
-        Jt[2 * n, 0] = xd * w
-        Jt[2 * n + 1, 1] = yd * w
-        Jt[2 * n, 2] = w
-        Jt[2 * n + 1, 3] = w
+            J[2 * n, j], J[2 * n + 1, j] = _rows(a0 * c0 + a1 * c1 + a2 * c2, b0 * c0 + b1 * c1 + b2 * c2,
+                                                 w, h, ou, ov)
+            J[2 * n, 3 + j], J[2 * n + 1, 3 + j] = _rows(a0 * R[0, j] + a1 * R[1, j] + a2 * R[2, j],
+                                                         b0 * R[0, j] + b1 * R[1, j] + b2 * R[2, j], w, h, ou, ov)
+        Jt[2 * n, 0], Jt[2 * n + 1, 0] = _rows(xd, 0.0, w, h, ou, ov)
+        Jt[2 * n, 1], Jt[2 * n + 1, 1] = _rows(0.0, yd, w, h, ou, ov)
+        Jt[2 * n, 2], Jt[2 * n + 1, 2] = _rows(1.0, 0.0, w, h, ou, ov)
+        Jt[2 * n, 3], Jt[2 * n + 1, 3] = _rows(0.0, 1.0, w, h, ou, ov)
         dxd = (x * r2, x * r2 * r2, 2.0 * xy, r2 + 2.0 * x * x, x * r2 * r2 * r2)
         dyd = (y * r2, y * r2 * r2, r2 + 2.0 * y * y, 2.0 * xy, y * r2 * r2 * r2)
         for j in range(m - 4):
-            Jt[2 * n, 4 + j] = (fx * dxd[j] + skew * dyd[j]) * w
-            Jt[2 * n + 1, 4 + j] = fy * dyd[j] * w
+            Jt[2 * n, 4 + j], Jt[2 * n + 1, 4 + j] = _rows(fx * dxd[j] + skew * dyd[j], fy * dyd[j], w, h, ou, ov)
     return e, J, Jt
+
+
+@njit(cache=True, inline="always")
+def _rows(ju, jv, g, h, ou, ov):
+    """One Jacobian column of a corner's two rows through the robust kernel: ``(g I + h u u^T) [ju, jv]``."""
+    d = h * (ou * ju + ov * jv)
+    return g * ju + ou * d, g * jv + ov * d
 
 
 @njit(cache=True)

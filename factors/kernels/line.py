@@ -30,6 +30,21 @@ def robust_weight(r, kind, k):
 
 
 @njit(cache=True)
+def robust_gh(s, kind, k):
+    """``factors.robust.robust_scaling`` of one whitened norm ``s``: ``(g, h)``."""
+    if kind == 1 and s > k:
+        phi = np.sqrt(2.0 * k * s - k * k)
+        g = phi / s
+        return g, k / phi - g
+    if kind == 2 and s > 1e-8:
+        q = s / k
+        phi = k * np.sqrt(np.log1p(q * q))
+        g = phi / s
+        return g, s / ((1.0 + q * q) * phi) - g
+    return 1.0, 0.0
+
+
+@njit(cache=True)
 def line_points(T_cam, image, rays, normal, offset, E, scale):
     """In-plane coordinates (P, 2) of the physical points of the rays (``reconstruct`` then ``to_2d``)."""
     P = image.shape[0]
