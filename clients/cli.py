@@ -57,12 +57,22 @@ def _cmd_solve(args) -> int:
                                 log_estimates=args.log_estimates)]
     else:
         results = solve_logs(args.logs, str(out), jobs=args.jobs, progress=None if args.quiet else sys.stderr,
-                             config=config, bag=_bag_options(args), log_estimates=args.log_estimates)
+                             config=config, bag=_bag_options(args) if _reads_bags(args) else None,
+                             log_estimates=args.log_estimates)
     failed = [r for r in results if r.error is not None]
     if args.quiet:  # else the progress line of each failed log said why already
         for r in failed:
             print(f"eyesync solve: {r.error}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def _reads_bags(args) -> bool:
+    """Whether the bag options matter: a bag among the logs, or a flag that only bags use (checked then).
+    Else ``rosbags`` stays unloaded (~25 ms of a 0.5-s solve of a contract log)."""
+    from eyesync.service.log import is_rosbag
+
+    return bool(args.setup or args.robot or args.target or Path(args.camera_info).suffix.lower() in (".yaml", ".yml")
+                or any(is_rosbag(p) for p in args.logs))
 
 
 def _bag_options(args):

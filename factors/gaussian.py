@@ -174,9 +174,10 @@ def covariance(A: np.ndarray, *, names=None, pseudo: bool = False) -> np.ndarray
 
 def _index(keep, n: int) -> tuple[np.ndarray, np.ndarray]:
     keep = np.asarray(keep, dtype=int).ravel()
-    if len(np.unique(keep)) != len(keep) or (len(keep) and (keep.min() < 0 or keep.max() >= n)):
+    kept = set(keep.tolist())  # sets, not np.unique / np.setdiff1d: those load numpy.ma (~15 ms of a solve)
+    if len(kept) != len(keep) or (len(keep) and (keep.min() < 0 or keep.max() >= n)):
         raise EyesyncError(f"marginal: indices must be distinct and in [0, {n}), got {keep.tolist()}")
-    return keep, np.setdiff1d(np.arange(n), keep)
+    return keep, np.array([j for j in range(n) if j not in kept], dtype=int)
 
 
 def marginal_information(A: np.ndarray, keep, *, names=None) -> np.ndarray:

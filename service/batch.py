@@ -28,7 +28,7 @@ from typing import Callable, TextIO
 from eyesync.factors.errors import EyesyncError
 from eyesync.service.estimator import Estimator, EstimatorConfig
 from eyesync.service.foxglove import EstimateLogger
-from eyesync.service.log import LogError, LogWriter, read_log
+from eyesync.service.log import LogError, LogWriter, is_rosbag, read_log
 
 log = logging.getLogger(__name__)
 
@@ -44,10 +44,10 @@ def estimator_from_log(path: str | Path, config: EstimatorConfig | None = None,
     skipped, the rest used); by default they are logged as warnings. A ROS 2 bag (a rosbag2 folder or
     file) is read as contract messages with ``bag``, a ``service.rosbag_input.BagOptions``.
     """
-    from eyesync.service.rosbag_input import bag_messages, is_rosbag
-
     est = Estimator(config)
     if is_rosbag(path):
+        from eyesync.service.rosbag_input import bag_messages  # rosbags loads here (~25 ms), for bags only
+
         est.add_all(bag_messages(path, bag, on_problem))
         return est
     est.add_all((rec.topic, rec.data) for rec in read_log(path, on_problem=on_problem))
@@ -126,7 +126,6 @@ def estimates_over_time(path: str | Path, final: dict, config: EstimatorConfig |
     A cut the data do not solve yet (no Setup, no camera data, a singular system) gives no Estimate:
     the plot starts later. A ROS 2 bag has no log times here: ``final`` alone, at its stamp.
     """
-    from eyesync.service.rosbag_input import is_rosbag
 
     records = [] if is_rosbag(path) else list(read_log(path, on_problem=lambda why: None))  # reported already
     return _estimates_over_records(records, final, config, steps, str(path))
@@ -283,7 +282,6 @@ def solve_joined(paths: list[str], out_dir: str, name: str, config: EstimatorCon
     restart), and so is this one. ROS 2 bags are refused (solve each on its own). A failure is returned,
     not raised, as ``solve_logs`` does; ``progress`` gets one line for it and one per skipped part.
     """
-    from eyesync.service.rosbag_input import is_rosbag
 
     t0 = time.perf_counter()
     paths = [p for p in paths if not Path(p).name.endswith(ESTIMATES_SUFFIX)]  # written by --log-estimates

@@ -149,7 +149,8 @@ def initial_hand_eye(spec: ProblemSpec, views: list[BoardView], T_camera_target:
     """OpenCV's closed form where it can run, else the Setup's prior."""
     # calibrateHandEye's time grows with the cube of the views (894 moving-board views: 7.6 s CPU, 50: 0.02 s);
     # an initial value needs few: at most 60, evenly spread over the views.
-    pick = np.unique(np.linspace(0, len(views) - 1, min(len(views), 60)).round().astype(int)) if views else []
+    # (sorted(set()), not np.unique: that loads numpy.ma, 20 ms of a 0.5-s ``eyesync solve``)
+    pick = sorted(set(np.linspace(0, len(views) - 1, min(len(views), 60)).round().astype(int).tolist())) if views else []
     T_bf = [spec.robot.fk(views[i].q) for i in pick]
     if len(views) >= 3:
         try:

@@ -101,7 +101,7 @@ def _on_gauge(fit: BoardFit, selected: tuple[int, ...]) -> tuple[gtsam.Values, n
     Returns the start and the chosen corrections (``OFFSETS_KEY``'s new layout), or none when none is chosen.
     """
     c = fit.values.atVector(OFFSETS_KEY)
-    left_out = np.setdiff1d(np.arange(len(c)), np.asarray(selected, dtype=np.intp))
+    left_out = np.array([j for j in range(len(c)) if j not in set(selected)], dtype=np.intp)
     start = fit.values
     if len(left_out):
         start = fit.values.retract(fit.marginals.conditional_shift(OFFSETS_KEY, left_out, -c[left_out]))

@@ -480,3 +480,27 @@ def _setup_metadata(metadata: Iterable[Metadata]) -> bytes | None:
         if m.name == SETUP_METADATA_NAME and SETUP_METADATA_KEY in m.metadata:
             return m.metadata[SETUP_METADATA_KEY].encode("utf-8")
     return None
+
+
+def is_rosbag(path: str | Path) -> bool:
+    """Whether ``path`` is a rosbag2: a folder with ``metadata.yaml``, a ``.db3`` file, or a ROS 2 MCAP file.
+
+    An MCAP file is a bag when its header's profile is ``ros2`` or its channels carry CDR; a
+    contract log (JSON messages) is not.
+    """
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").is_file()
+    if p.suffix == ".db3":
+        return p.is_file()
+    if p.suffix != ".mcap" or not p.is_file():
+        return False
+    try:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            if reader.get_header().profile == "ros2":
+                return True
+            summary = reader.get_summary()
+            return summary is not None and any(c.message_encoding == "cdr" for c in summary.channels.values())
+    except (OSError, McapError, ValueError, EOFError):
+        return False  # not readable as MCAP here: the log reader says why

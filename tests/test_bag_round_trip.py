@@ -19,7 +19,8 @@ import pytest
 from eyesync.clients.sim_cell.bag_writer import RoundTripConfig, write_round_trip
 from eyesync.service.batch import solve_log
 from eyesync.service.log import LogWriter, read_log
-from eyesync.service.rosbag_input import BagOptions, is_rosbag, one_line
+from eyesync.service.log import is_rosbag
+from eyesync.service.rosbag_input import BagOptions, one_line
 
 
 @pytest.fixture(scope="module")

@@ -29,8 +29,8 @@ from eyesync.factors.robots import PANDA
 from eyesync.service import messages as contract
 from eyesync.service.batch import solve_log
 from eyesync.service.estimator import EstimatorConfig
-from eyesync.service.log import LogWriter
-from eyesync.service.rosbag_input import (BagError, BagOptions, RosbagInput, TfChain, camera_from_info, is_rosbag,
+from eyesync.service.log import LogWriter, is_rosbag
+from eyesync.service.rosbag_input import (BagError, BagOptions, RosbagInput, TfChain, camera_from_info,
                                   parse_target_text, read_camera_info_yaml, robot_from_name_or_file, robot_from_urdf)
 from eyesync.simdata.board import T_FLANGE_CAMERA_TRUE, view_pool
 
