@@ -112,7 +112,8 @@ class ReferenceCurve:
             object.__setattr__(self, "_tree", cKDTree(self.xy))
         return self._tree
 
-    def continued(self, at_end: bool, length: float, lateral=None) -> tuple["ReferenceCurve", int]:
+    def continued(self, at_end: bool, length: float, lateral=None, *,
+                  compiled: bool = True) -> tuple["ReferenceCurve", int]:
         """The reference continued past one end, at least ``length`` m further. Returns ``(curve, shift)``.
 
         The continuation leaves the end along its tangent ``T`` (outward) and bends by ``lateral(t)``
@@ -121,6 +122,8 @@ class ReferenceCurve:
         The spline keeps its knots, so the old coefficients keep their meaning: coefficient ``i`` of this
         curve is coefficient ``i + shift`` of the new one, and arc lengths move by ``shift * knot_spacing``
         (a continuation before the start is a whole number of knot spans long; ``shift`` is 0 at the end).
+        ``compiled``: the new arc by ``factors.kernels.fold.continuation`` (``False``: numpy, its reference;
+        ~40 small calls, 0.3 ms of a live frame that continues the reference).
         """
         step = float(self.s[1] - self.s[0])
         per_knot = int(round(self.knot_spacing / step))
@@ -134,15 +137,23 @@ class ReferenceCurve:
         # Fine samples of the arc, resampled at whole steps of its arc length (the spline's s is arc length).
         t = np.linspace(0.0, 2.0 * n * step, 16 * n + 1)
         y = np.zeros_like(t) if lateral is None else np.asarray(lateral(t), dtype=float)
-        fine = self.xy[i] + t[:, None] * T + y[:, None] * N
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
-        sn = step * np.arange(0, n + 1)
-        if arc[-1] < sn[-1]:
+        if compiled:
+            from eyesync.factors.kernels.fold import continuation
+
+            xy, tan, ok = continuation(float(self.xy[i, 0]), float(self.xy[i, 1]), float(T[0]), float(T[1]), t,
+                                       np.ascontiguousarray(y), step, n)
+        else:
+            fine = self.xy[i] + t[:, None] * T + y[:, None] * N
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
+            sn = step * np.arange(0, n + 1)
+            ok = arc[-1] >= sn[-1]
+            if ok:
+                xy = np.column_stack([np.interp(sn, arc, fine[:, 0]), np.interp(sn, arc, fine[:, 1])])
+                tan = np.gradient(xy, axis=0)
+                tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+                xy, tan = xy[1:], tan[1:]
+        if not ok:
             raise EyesyncError("the reference continuation bends too much")
-        xy = np.column_stack([np.interp(sn, arc, fine[:, 0]), np.interp(sn, arc, fine[:, 1])])
-        tan = np.gradient(xy, axis=0)
-        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
-        xy, tan = xy[1:], tan[1:]
         if at_end:
             xy, tan, shift = np.vstack([self.xy, xy]), np.vstack([self.tangent, tan]), 0
             n_coef = max(self.n_coefficients, int(np.ceil(step * (len(xy) - 1) / self.knot_spacing)) + 3)

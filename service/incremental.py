@@ -111,8 +111,21 @@ def _polyfit(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
     """Least-squares ``y ~ a0 + a1 t + a2 t^2`` (t, y in m; ``degree`` 0-2): ``[a0, a1, a2]``, unused ones 0."""
     a = np.zeros(3)
     A = np.column_stack([(t / 0.01) ** k for k in range(degree + 1)])  # t in cm: well conditioned
-    a[:degree + 1] = np.linalg.lstsq(A, y, rcond=None)[0] / 0.01 ** np.arange(degree + 1)
+    # the normal equations (at most 3 x 3 of powers of centimetres): lstsq's SVD took ~50 us of a live frame
+    a[:degree + 1] = np.linalg.solve(A.T @ A, A.T @ y) / 0.01 ** np.arange(degree + 1)
     return a
+
+
+def _embedded(M: np.ndarray, c: int, shift: int, n: int) -> np.ndarray:
+    """``M`` (c + K0, c + K0) over ``[calibration (c), coefficients (K0)]`` in an (n, n) zero matrix whose
+    coefficient ``i + shift`` is ``M``'s ``i``: four block copies (``np.ix_`` took ~40 us a continuing frame)."""
+    out = np.zeros((n, n))
+    k = M.shape[0] - c
+    out[:c, :c] = M[:c, :c]
+    out[:c, c + shift:c + shift + k] = M[:c, c:]
+    out[c + shift:c + shift + k, :c] = M[c:, :c]
+    out[c + shift:c + shift + k, c + shift:c + shift + k] = M[c:, c:]
+    return out
 
 
 def _anchor_prior(state: LineState, info: np.ndarray) -> GaussianPrior:
@@ -415,11 +428,9 @@ class IncrementalLine:
     def _grow(self, curve, shift: int) -> None:
         """Re-index the normal equations for ``curve`` (old coefficient i is its i + shift), add the new ones' priors."""
         c, K0, K = self.n_cal, (self.curve.n_coefficients if self.curve is not None else 0), curve.n_coefficients
-        H0 = self.H
-        old = np.concatenate([np.arange(c), c + shift + np.arange(K0)])
         n = c + K
-        info, H, eta = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
-        info[np.ix_(old, old)], H[np.ix_(old, old)], eta[old] = self.info, H0, self.eta
+        info, H, eta = _embedded(self.info, c, shift, n), _embedded(self.H, c, shift, n), np.zeros(n)
+        eta[:c], eta[c + shift:c + shift + K0] = self.eta[:c], self.eta[c:]
         w = np.zeros(K)
         w[shift:shift + K0] = self.coefs
         # The new coefficients start on the straight continuation of the old ones (a line is exact for the

@@ -246,3 +246,19 @@ def test_arrow_step_says_when_the_system_is_not_positive_definite():
         H0[i, :] = H0[:, i] = 0.0
         ok, _, _ = arrow_step(bad, H0, eta, 9, 3, 9)
         assert not ok
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("at_end", [True, False])
+def test_reference_continuation_kernel_equals_numpy(seed, at_end):
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0.0, rng.uniform(0.1, 0.4), 150)
+    curve = ReferenceCurve.from_polyline(np.column_stack([u, rng.uniform(0.01, 0.05) * np.sin(5 * u)]))
+    a = rng.uniform(-3.0, 3.0)  # a bend of radius >= 0.17 m, zero with zero slope at the end
+    bend = lambda t: a * t**2  # noqa: E731
+    for length in (0.004, 0.03, 0.07):
+        got, shift = curve.continued(at_end, length, bend)
+        ref, shift_ref = curve.continued(at_end, length, bend, compiled=False)
+        assert shift == shift_ref and got.n_coefficients == ref.n_coefficients
+        for name in ("xy", "s", "tangent", "normal", "seg_tangent"):
+            _close(getattr(got, name), getattr(ref, name), 1e-12)

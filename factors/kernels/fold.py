@@ -291,3 +291,44 @@ def frame_cameras(X, da, T_bf, image):
     for m in range(M):
         starts[m + 1] += starts[m]
     return T_cam, adjoint(Rt, ti), adjoint(Rz, np.zeros(3)), starts
+
+
+@njit(cache=True)
+def continuation(x0, y0, Tx, Ty, t, lat, step, n):
+    """``ReferenceCurve.continued``'s new arc (its numpy reference): the curve ``end + t T + lat(t) N``
+    (``N`` = ``T`` turned +90 deg) sampled at ``t`` (M,) m, resampled every ``step`` of its arc length.
+
+    Returns ``xy`` and ``tan`` (n, 2) of the samples 1..n (unit tangents by central differences, one-sided
+    at the ends, as ``np.gradient``), and ``ok``: False when the arc is shorter than ``n step``.
+    """
+    m = t.shape[0]
+    fx, fy, arc = np.empty(m), np.empty(m), np.empty(m)
+    for k in range(m):
+        fx[k] = x0 + t[k] * Tx - lat[k] * Ty
+        fy[k] = y0 + t[k] * Ty + lat[k] * Tx
+    arc[0] = 0.0
+    for k in range(1, m):
+        arc[k] = arc[k - 1] + np.sqrt((fx[k] - fx[k - 1]) ** 2 + (fy[k] - fy[k - 1]) ** 2)
+    xy = np.empty((n + 1, 2))
+    tan = np.empty((n, 2))
+    if arc[m - 1] < step * n:
+        return xy[1:], tan, False
+    k = 0
+    for j in range(n + 1):  # np.interp: linear between the fine samples that bracket s
+        s = step * j
+        while k < m - 2 and arc[k + 1] <= s:
+            k += 1
+        if s >= arc[m - 1]:
+            xy[j, 0], xy[j, 1] = fx[m - 1], fy[m - 1]
+        else:
+            f = (s - arc[k]) / (arc[k + 1] - arc[k])
+            xy[j, 0] = fx[k] + f * (fx[k + 1] - fx[k])
+            xy[j, 1] = fy[k] + f * (fy[k + 1] - fy[k])
+    for j in range(1, n + 1):
+        if j < n:
+            gx, gy = 0.5 * (xy[j + 1, 0] - xy[j - 1, 0]), 0.5 * (xy[j + 1, 1] - xy[j - 1, 1])
+        else:
+            gx, gy = xy[j, 0] - xy[j - 1, 0], xy[j, 1] - xy[j - 1, 1]
+        g = np.sqrt(gx * gx + gy * gy)
+        tan[j - 1, 0], tan[j - 1, 1] = gx / g, gy / g
+    return xy[1:], tan, True
