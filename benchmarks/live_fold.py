@@ -13,7 +13,7 @@ service does at real time; the figures are wall-clock per frame, in one process 
 running (the service adds the GIL it shares with Zenoh's callbacks, and the batch child on the
 other core: ``benchmarks/service_load.py``).
 
-    python benchmarks/live_fold.py [--repeats 3] [--gap-ms 4]
+    python benchmarks/live_fold.py [--repeats 3] [--gap-ms 4] [--spin]
 
 On this shared 2-core machine a fold after a sleep costs 2-3x one back to back (session 10: 0.24 -> 0.6-0.8 ms
 p50 after 4 ms asleep, with the same code and data): what a fold touches is no longer in the caches. The
@@ -55,9 +55,19 @@ def _estimator(messages) -> Estimator:
     return est
 
 
-def _case(messages, cut_frame: int, repeats: int, gap_s: float = 0.0) -> dict:
+def _wait(seconds: float, spin: bool) -> None:
+    """``seconds`` asleep, or in a busy loop on the clock (``spin``: the core never idles)."""
+    if not spin:
+        time.sleep(seconds)
+        return
+    t = time.perf_counter()
+    while time.perf_counter() - t < seconds:
+        pass
+
+
+def _case(messages, cut_frame: int, repeats: int, gap_s: float = 0.0, spin: bool = False) -> dict:
     """Fold every line frame from line frame ``cut_frame`` on into a batch solve of what came before,
-    ``gap_s`` of sleep before each (0: back to back)."""
+    ``gap_s`` of sleep (or of a busy loop: ``spin``) before each (0: back to back)."""
     lines = [i for i, (t, _, _) in enumerate(messages) if t == "camera/line"]
     cut = lines[cut_frame]
     anchor = _estimator(messages[:cut])
@@ -75,7 +85,7 @@ def _case(messages, cut_frame: int, repeats: int, gap_s: float = 0.0) -> dict:
         for d, w in zip(dets, windows):
             n = live.curve.n_coefficients if live.curve is not None else 0
             if gap_s:
-                time.sleep(gap_s)
+                _wait(gap_s, spin)
             t0 = time.perf_counter()
             live.fold([d], w)
             times.append(time.perf_counter() - t0)
@@ -110,6 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--json", type=Path, default=REPO / DEFAULT_JSON)
     p.add_argument("--gap-ms", type=float, default=4.0,
                    help="also the known-line case with this sleep before each fold, as in the service (0: not)")
+    p.add_argument("--spin", action="store_true", help="wait --gap-ms in a busy loop instead of asleep")
     args = p.parse_args(argv)
     git, t0 = git_describe(), time.perf_counter()
     load_cached()  # as the service does at its start: else the first fold loads the fold kernels' code (~0.1 s)
@@ -119,8 +130,9 @@ def main(argv: list[str] | None = None) -> dict:
     results = {"known line": _case(two_laps, int(0.75 * n_lines), args.repeats),
                "new line (from the board solution)": _case(one_lap, 0, args.repeats)}
     if args.gap_ms:  # the service's case: the worker sleeps between frames (20 ms apart at 1x, 4 ms at 5x)
-        results[f"known line, {args.gap_ms:g} ms asleep before each"] = _case(
-            two_laps, int(0.75 * n_lines), args.repeats, args.gap_ms * 1e-3)
+        how = "in a busy loop" if args.spin else "asleep"
+        results[f"known line, {args.gap_ms:g} ms {how} before each"] = _case(
+            two_laps, int(0.75 * n_lines), args.repeats, args.gap_ms * 1e-3, args.spin)
     meta = run_meta("live_fold.py", argv, git, time.perf_counter() - t0,
                     notes="wall clock per frame, one frame per fold, one process; 30-point frames")
     out = {"meta": meta, "results": results}

@@ -26,7 +26,7 @@ import numpy as np
 
 from eyesync.factors.board_factor import skew_rows
 from eyesync.factors.flange_interpolation import interpolate_flange
-from eyesync.factors.robust import sqrt_weights
+from eyesync.factors.robust import robust_scaling, scale_jacobians
 
 
 def so3_right_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
@@ -133,20 +133,22 @@ def pose_pair_sqrt_information(T_camera_target, stamps, flange_stamps, T_base_fl
 
 def whitened_pose_pair(T_camera_target, stamps, flange_stamps, T_base_flange, W, X, T_base_target, dt,
                        robust="none", robust_k=3.0, jacobians=False):
-    """Whitened, robustly weighted residual (6N,) and Jacobians (6N, 6), (6N, 6), (6N, 1).
+    """Whitened residual (6N,) through the robust kernel, and its Jacobians (6N, 6), (6N, 6), (6N, 1).
 
-    Robust weights act per image on its whitened RMS per component (a 6-vector of unit-variance noise has
-    RMS ~1), held within one linearization as GTSAM's robust models are.
+    The kernel acts per image on its whitened RMS per component ``s = |W e| / sqrt(6)`` (a 6-vector of
+    unit-variance noise has RMS ~1), square-rooted as the board corners' (``factors.robust.robust_scaling``):
+    ``r' = g(s) W e`` with ``|r'|^2 / 2 = 6 rho(s)``, ``|W e|^2 / 2`` where ``rho`` is quadratic, and the
+    exact Jacobian ``(g I + h u u^T) W J``.
     """
     e, H = pose_pair_residual(T_camera_target, stamps, flange_stamps, T_base_flange, X, T_base_target, dt,
                               jacobians)
     ew = np.einsum("nij,nj->ni", W, e)
-    w = sqrt_weights(np.linalg.norm(ew, axis=1) / np.sqrt(6.0), robust, robust_k)
-    r = (ew * w[:, None]).ravel()
+    g, h = robust_scaling(np.linalg.norm(ew, axis=1) / np.sqrt(6.0), robust, robust_k)
+    r = (ew * g[:, None]).ravel()
     if not jacobians:
         return r, None
-    Ww = W * w[:, None, None]
-    return r, {k: (Ww @ H[k]).reshape(-1, H[k].shape[2]) for k in ("X", "T_base_target", "dt")}
+    return r, {k: scale_jacobians(W @ H[k], ew, g, h).reshape(-1, H[k].shape[2])
+               for k in ("X", "T_base_target", "dt")}
 
 
 def _error(T_ct, stamps, flange_stamps, T_bf, W, keys, robust, robust_k, this, values, H):

@@ -6,15 +6,17 @@ So the kernels act point by point inside the factor, and the factor's error
 must still be the robust cost, as GTSAM's robust models report it: LM judges
 its steps by that error.
 
-``robust_scaling`` (the board corners): each point's whitened residual ``r``
-(d,) becomes ``r' = g r`` with ``|r'|^2 / 2 = rho(|r|)``, and its Jacobian rows
-the exact derivative, ``g I + h u u^T`` (``u = r / |r|``): Gauss-Newton on the
-robust cost itself (Triggs et al., "Bundle adjustment: a modern synthesis",
-section 4.3's square-rooted cost). ``sqrt_weights`` (the line points and pose
-pairs): iteratively reweighted rows, the weight held within one linearization.
-The error such a factor reports, ``w r^2 / 2``, is not ``rho``: LM judged by it
-stopped at points that depended on where it started (a board fit of 20 views,
-Huber: 1.5 sigma apart in a joint offset).
+``robust_scaling`` (the board corners and the pose pairs, in GTSAM factors):
+each point's whitened residual ``r`` (d,) becomes ``r' = g r`` with
+``|r'|^2 / 2 = rho(|r|)``, and its Jacobian rows the exact derivative,
+``g I + h u u^T`` (``u = r / |r|``): Gauss-Newton on the robust cost itself
+(Triggs et al., "Bundle adjustment: a modern synthesis", section 4.3's
+square-rooted cost). Reweighted rows (``sqrt(w) r``, ``w`` held) would report
+``w |r|^2 / 2``, which is not ``rho``: GTSAM's LM judged by it stopped at
+points that depended on where it started (a board fit of 20 views, Huber: 1.5
+sigma apart in a joint offset). ``sqrt_weights`` stays for the line points,
+whose own solver (``service/line_system.py``) holds the weights fixed between
+refreshes, so the cost it judges by is the quadratic it steps on.
 """
 
 from __future__ import annotations

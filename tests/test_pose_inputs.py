@@ -137,15 +137,15 @@ def test_pose_pair_factor_jacobians_match_numerical():
     f = pose_pair_factor(Z, stamps, np.tile([0.01, 0.003], (4, 1)), t_f, T_bf, np.tile([1e-3, 5e-4], (len(t_f), 1)),
                          1, 2, 3, X, T_BT_TRUE, 0.004)
     assert_jacobians_match(f, _values(X, T_BT_TRUE, 0.004), eps=1e-7)
-    # Robust weights are held within a linearization (as GTSAM's): the Jacobian is the weighted one.
+    # Through the robust kernel: the error is 6 rho(s) of each image's whitened RMS s, the Jacobian exact.
     g = pose_pair_factor(Z, stamps, np.tile([0.01, 0.003], (4, 1)), t_f, T_bf, np.tile([1e-3, 5e-4], (len(t_f), 1)),
                          1, 2, 3, X, T_BT_TRUE, 0.004, robust="huber", robust_k=3.0)
     v = _values(X, T_BT_TRUE, 0.004)
     e, e_w = f.whitenedError(v).reshape(-1, 6), g.whitenedError(v).reshape(-1, 6)
-    w = np.linalg.norm(e_w, axis=1) / np.linalg.norm(e, axis=1)
-    assert np.all(w < 1.0)  # residuals of tenths of radians in sigmas of 0.01: all down-weighted
-    np.testing.assert_allclose(g.linearize(v).jacobian()[0], np.repeat(w, 6)[:, None] * f.linearize(v).jacobian()[0],
-                               rtol=1e-9, atol=1e-9)
+    s = np.linalg.norm(e, axis=1) / np.sqrt(6.0)
+    assert np.all(s > 3.0)  # residuals of tenths of radians in sigmas of 0.01: all beyond the kernel's k
+    np.testing.assert_allclose(0.5 * np.sum(e_w**2, axis=1), 6.0 * (3.0 * s - 4.5), rtol=1e-10)
+    assert_jacobians_match(g, v, eps=1e-7)
 
 
 def test_flange_board_factor_jacobians_match_numerical():
