@@ -46,7 +46,7 @@ def _random_view(rng, n=25, k3=True):
 @pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
 @pytest.mark.parametrize("k3", [False, True])
 def test_compiled_board_residual_is_the_numpy_one(robust, k3):
-    rng = np.random.default_rng(hash((robust, k3)) % 2**32)
+    rng = np.random.default_rng([("none", "huber", "cauchy").index(robust), int(k3)])
     for _ in range(5):
         uv, p_t, X, T_bf, T_bt, theta, skew = _random_view(rng, k3=k3)
         args = (uv, p_t, X, T_bf, T_bt, theta, skew, rng.uniform(0.3, 2.0), robust, rng.uniform(1.0, 5.0))

@@ -23,6 +23,7 @@ from eyesync.factors.board_views import BoardViews, FlangeOffsets
 from eyesync.factors.kinematics import KR6_R900_TABLE2
 from eyesync.factors.robot_pose_factor import corrected_robot, robot_pose_factor
 from eyesync.factors.robots import PANDA
+from test_urdf_chain import URDF_PANDA
 
 X_KEY, BT_KEY, THETA_KEY, C_KEY = 1, 2, 3, 4
 FLANGE = [10, 11, 12, 13]
@@ -41,24 +42,34 @@ def _pose(rng, rot, trans) -> gtsam.Pose3:
 def _scene(rng, robot, params):
     """Four views of one board (20-30 corners each, two of view 1 behind the camera), noisy detections.
 
-    Returns the joints, detections, board points, nominal intrinsics, the values of ``BoardViews``' keys
-    (``xi`` of a few mrad and mm) and the ``FlangeOffsets`` of the scene."""
+    Each camera sees the board from 0.4-0.8 m; the joints are random, so each view's ``xi`` (what puts its
+    flange there from FK) is large: Exp's Jacobian is far from the identity. Returns the joints,
+    detections, board points, nominal intrinsics, the values of ``BoardViews``' keys and the
+    ``FlangeOffsets`` of the scene."""
     X = _pose(rng, 0.3, 0.1)
-    q = rng.uniform(-1.5, 1.5, (len(FLANGE), robot.n_joints))
+    T_bt = _pose(rng, np.pi, 1.0)
     c = rng.normal(0, 1e-3, len(params))
-    xi = rng.normal(0, 3e-3, (len(FLANGE), 6))
-    T_bf = [gtsam.Pose3(T).compose(gtsam.Pose3.Expmap(x))
-            for T, x in zip(corrected_robot(robot, params, c).fk_batch(q), xi)]
-    # the board 0.4-0.8 m in front of each camera (T_base_target = T_base_flange X T_camera_target)
-    T_bt = T_bf[0].compose(X).compose(gtsam.Pose3(gtsam.Rot3(), [0.0, 0.0, 0.6]))
+    robot_c = corrected_robot(robot, params, c)
+    q, xi, T_bf = [], [], []
+    for _ in FLANGE:
+        # T_base_flange = T_base_target T_camera_target^-1 X^-1, the board 0.4-0.8 m in front of the camera
+        T = T_bt.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.uniform(-0.3, 0.3, 3)),
+                                     [rng.uniform(-0.05, 0.05), 0.0, rng.uniform(0.4, 0.8)]).inverse()).compose(
+            X.inverse())
+        while True:  # joints whose FK is less than 2.5 rad away in rotation (Logmap well inside pi)
+            qi = rng.uniform(-1.5, 1.5, robot.n_joints)
+            x = gtsam.Pose3.Logmap(gtsam.Pose3(robot_c.fk(qi)).between(T))
+            if np.linalg.norm(x[:3]) < 2.5:
+                break
+        q.append(qi), xi.append(x), T_bf.append(T)
     uv, p_t = [], []
     for i, T in enumerate(T_bf):
         n = int(rng.integers(20, 31))
         p = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), np.zeros(n)])
+        if i == 1:
+            p[:2, 2] = -50.0  # behind the camera: no weight
         M = T.compose(X).between(T_bt).matrix()
         pc = p @ M[:3, :3].T + M[:3, 3]
-        if i == 1:
-            p[:2, 2] = -50.0 if M[2, 2] > 0 else 50.0  # behind the camera: no weight
         uv.append(600.0 * pc[:, :2] / np.abs(pc[:, 2:]) + 320.0 + rng.normal(0, 2.0, (n, 2)))
         p_t.append(p)
     theta = np.array([600.0, 610.0, 320.0, 240.0, -0.1, 0.02, 1e-3, -1e-3, 0.01])
@@ -70,8 +81,8 @@ def _scene(rng, robot, params):
         values.insert(C_KEY, c)
     for k, x in zip(FLANGE, xi):
         values.insert(k, x)
-    flanges = FlangeOffsets(robot, q, 1e-4, FLANGE, C_KEY if params else None, params)
-    return q, uv, p_t, theta, values, flanges
+    flanges = FlangeOffsets(robot, np.array(q), 1e-4, FLANGE, C_KEY if params else None, params)
+    return np.array(q), uv, p_t, theta, values, flanges
 
 
 def _with_reference_flanges(values, flanges):
@@ -96,7 +107,7 @@ def _moved(values, rng, keys):
 @pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
 @pytest.mark.parametrize("with_c", [False, True])
 def test_board_views_are_the_per_view_factors(key_theta, robust, with_c):
-    rng = np.random.default_rng(hash((key_theta, robust, with_c)) % 2**32)
+    rng = np.random.default_rng([0 if key_theta is None else 1, ("none", "huber", "cauchy").index(robust), with_c])
     params = (1, 2, 6, 11, 15) if with_c else ()
     _, uv, p_t, theta, values, flanges = _scene(rng, KR6_R900_TABLE2, params)
     skew = 0.7
@@ -124,7 +135,11 @@ def test_board_views_are_the_per_view_factors(key_theta, robust, with_c):
     assert np.count_nonzero(factors[1].unwhitenedError(values) == 0.0) >= 4  # the corners behind the camera
 
 
-@pytest.mark.parametrize("robot", [KR6_R900_TABLE2, PANDA], ids=["kr6_table2", "panda_modified"])
+ROBOTS = pytest.mark.parametrize("robot", [KR6_R900_TABLE2, PANDA, URDF_PANDA],
+                                 ids=["kr6_table2", "panda_modified", "panda_urdf"])
+
+
+@ROBOTS
 @pytest.mark.parametrize("with_c", [False, True])
 def test_board_views_jacobians(robot, with_c):
     rng = np.random.default_rng(5 + with_c)
@@ -136,7 +151,7 @@ def test_board_views_jacobians(robot, with_c):
         assert_jacobians_match(views.factor(i), values)
 
 
-@pytest.mark.parametrize("robot", [KR6_R900_TABLE2, PANDA], ids=["kr6_table2", "panda_modified"])
+@ROBOTS
 @pytest.mark.parametrize("with_c", [False, True])
 def test_flange_offsets_are_the_robot_pose_factors_gaussian(robot, with_c):
     """``xi``'s prior is ``Log(FK(q; c)^-1 T_base_flange)`` under the pose factor's covariance: one model."""
@@ -149,8 +164,7 @@ def test_flange_offsets_are_the_robot_pose_factors_gaussian(robot, with_c):
         ref = robot_pose_factor(robot, qi, 1e-4, kr, key_c, params)
         prior = flanges.prior(i)
         assert_close(prior.unwhitenedError(values), ref.unwhitenedError(at))
-        np.testing.assert_allclose(prior.noiseModel().covariance(), ref.noiseModel().covariance(),
-                                   rtol=1e-10, atol=1e-24)
+        assert_close(prior.noiseModel().covariance(), ref.noiseModel().covariance())
     c = values.atVector(C_KEY) if with_c else None
     for x, x_back in zip([values.atVector(k) for k in FLANGE], flanges.offsets_of([T.matrix() for T in flanges.poses(values)], c)):
         assert_close(x_back, x)
