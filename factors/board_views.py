@@ -187,7 +187,7 @@ class BoardViews:
         self.key_X, self.key_T_base_target, self.flanges = key_X, key_T_base_target, flanges
         self.pixel_sigma, self.theta, self.skew = float(pixel_sigma), np.array(theta, dtype=float), float(skew)
         self.key_theta, self.robust, self.robust_k = key_theta, robust, float(robust_k)
-        self._at = None  # (X, T_base_target, xi (V, 6), theta bytes, c bytes, jacobians) the rows below are at
+        self._at = None  # (X, T_base_target, each xi's bytes, theta bytes, c bytes, jacobians) the rows below are at
         self._e = self._H = None  # per view: residual (2N_i,), Jacobian blocks in the keys' order
 
     def factor(self, i: int) -> gtsam.CustomFactor:
@@ -235,7 +235,7 @@ class BoardViews:
                 if fl.params:
                     blocks.append(J_bf @ (E[j].inverse().AdjointMap() @ J_fk[j]))
                 self._H.append(blocks)
-        self._at = (X, T_bt, xi, theta.tobytes(), c.tobytes(), jacobians)
+        self._at = (X, T_bt, [x.tobytes() for x in xi], theta.tobytes(), c.tobytes(), jacobians)
 
     def _error(self, i, keys, this, values, H):
         X, xi, T_bt = values.atPose3(keys[0]), values.atVector(keys[1]), values.atPose3(keys[2])
@@ -244,7 +244,7 @@ class BoardViews:
         at = self._at
         # the rows of the last evaluation are this factor's when its own inputs are those it was computed at
         if at is None or (H is not None and not at[5]) or not (
-                np.array_equal(xi, at[2][i]) and X.equals(at[0], 0.0) and T_bt.equals(at[1], 0.0)
+                xi.tobytes() == at[2][i] and X.equals(at[0], 0.0) and T_bt.equals(at[1], 0.0)
                 and theta.tobytes() == at[3] and c.tobytes() == at[4]):
             self._evaluate(values, X, T_bt, theta, c, H is not None)
         if H is not None:

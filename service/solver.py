@@ -55,11 +55,17 @@ class DenseMarginals:
         # log det of the information R^T R: the Laplace evidence of a model needs it (service/kinematic_model.py).
         self.log_det_information = log_det_from_sqrt(R)
         self._R = R
-        self._cov = covariance_from_sqrt(R)
+        self._C = None  # the covariance, computed when first asked for (model selection needs only log det)
         self._slices, col = {}, 0
         for k in keys:
             self._slices[k] = slice(col, col + dims[k])
             col += dims[k]
+
+    @property
+    def _cov(self) -> np.ndarray:
+        if self._C is None:
+            self._C = covariance_from_sqrt(self._R)
+        return self._C
 
     def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam.Marginals' name)
         s = self._slices[key]
