@@ -171,21 +171,24 @@ def test_flange_offsets_are_the_robot_pose_factors_gaussian(robot, with_c):
 
 
 def test_solve_of_a_board_log_loads_no_numba(tmp_path):
-    """The whole process, as a user runs it: numba, scipy and zenoh stay unloaded (their imports were ~0.5 s)."""
+    """The whole process, as a user runs it: numba, scipy and zenoh stay unloaded (their imports were ~0.5 s),
+    and so do rosbags, numpy.ma and mcap.writer (~70 ms of a 0.5-s solve)."""
     from eyesync.clients.simfiles import write_simulation
     from eyesync.simdata.board import BoardScenario, simulate_board
 
     log = write_simulation(simulate_board(BoardScenario(robot="table2", n_views=6, seed=3)), tmp_path / "b.mcap")[0]
     code = ("import sys, json; from eyesync.clients.cli import main; rc = main(sys.argv[1:]); "
             "print(json.dumps({'rc': rc, 'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('numba', 'zenoh', 'scipy', 'gtsam'))}))")
+            "('numba', 'zenoh', 'scipy', 'gtsam', 'rosbags') or m in ('numpy.ma', 'mcap.writer'))}))")
     r = subprocess.run([sys.executable, "-c", code, "solve", str(log), "--out", str(tmp_path / "out"), "--quiet"],
                        capture_output=True, text=True, timeout=120, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["rc"] == 0 and (tmp_path / "out" / "b.json").is_file()
     loaded = out["modules"]
-    assert not [m for m in loaded if m.split(".")[0] in ("numba", "zenoh", "scipy")], loaded
+    # nor rosbags (a contract log is no bag), numpy.ma (np.unique loads it) or mcap.writer (importlib.metadata)
+    assert not [m for m in loaded if m.split(".")[0] in ("numba", "zenoh", "scipy", "rosbags")
+                or m in ("numpy.ma", "mcap.writer")], loaded
     assert "gtsam" in loaded  # the check sees the modules
 
 
