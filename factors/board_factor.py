@@ -19,16 +19,8 @@ import numpy as np
 
 from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
+from eyesync.factors.kinematics import skew_matrix
 from eyesync.factors.robust import robust_scaling, scale_jacobians
-
-
-def skew_rows(p: np.ndarray) -> np.ndarray:
-    """Skew matrices ``[p]x`` of points ``p`` (N, 3), shape (N, 3, 3)."""
-    S = np.zeros((len(p), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
-    return S
 
 
 def transform_points(T: gtsam.Pose3, p: np.ndarray, jacobian: bool = False):
@@ -41,7 +33,7 @@ def transform_points(T: gtsam.Pose3, p: np.ndarray, jacobian: bool = False):
     if not jacobian:
         return q, None
     D = np.empty((len(p), 3, 6))
-    D[:, :, :3] = -R @ skew_rows(p)  # d(R (p + w x p))/dw = -R [p]x
+    D[:, :, :3] = -R @ skew_matrix(p)  # d(R (p + w x p))/dw = -R [p]x
     D[:, :, 3:] = R
     return q, D
 

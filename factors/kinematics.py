@@ -384,6 +384,15 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def skew_matrix(a: np.ndarray) -> np.ndarray:
+    """``[a]x`` of (..., 3) vectors, shape (..., 3, 3): ``skew_matrix(a) @ b`` is ``a x b``."""
+    a = np.asarray(a)
+    K = np.zeros(a.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    return K
+
+
 def param_name(index: int) -> str:
     """``"theta_offset_3"`` etc. (joints 1-based) of a DH correction index."""
     return f"{DH_PARAMS[index % 4]}_{index // 4 + 1}"

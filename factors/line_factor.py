@@ -42,7 +42,7 @@ import numpy as np
 
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import exposure_flange_poses
-from eyesync.factors.kinematics import Robot, cross_rows
+from eyesync.factors.kinematics import Robot, cross_rows, skew_matrix
 from eyesync.factors.line_curve import _BSPLINE, _BSPLINE_D, PlaneFrame, ReferenceCurve
 from eyesync.factors.robust import sqrt_weights
 
@@ -94,21 +94,13 @@ class LineImages:
                           None if self.drays_dtheta is None else self.drays_dtheta[sel], self.theta0)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
 def adjoint(T: np.ndarray) -> np.ndarray:
     """GTSAM's ``Pose3.AdjointMap`` of (..., 4, 4) matrices: (..., 6, 6) for ``[w, v]``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
     A = np.zeros(T.shape[:-2] + (6, 6))
     A[..., :3, :3] = R
     A[..., 3:, 3:] = R
-    A[..., 3:, :3] = _skew(t) @ R
+    A[..., 3:, :3] = skew_matrix(t) @ R
     return A
 
 

@@ -24,15 +24,15 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from eyesync.factors.board_factor import skew_rows
 from eyesync.factors.flange_interpolation import interpolate_flange
+from eyesync.factors.kinematics import skew_matrix
 from eyesync.factors.robust import robust_scaling, scale_jacobians
 
 
 def so3_right_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     """``Jr^-1(phi)`` (N, 3, 3) of rotation vectors ``phi`` (N, 3): ``Log(R Exp(d)) = phi + Jr^-1 d + O(d^2)``."""
     theta = np.linalg.norm(phi, axis=1)
-    S = skew_rows(phi)
+    S = skew_matrix(phi)
     small = theta < 1e-5
     th = np.where(small, 1.0, theta)
     # 1/th^2 - (1 + cos th) / (2 th sin th); its series near 0 is 1/12 + th^2/720.
@@ -47,7 +47,7 @@ def _adjoint_inverse(X: np.ndarray) -> np.ndarray:
     Ad = np.zeros((6, 6))
     Ad[:3, :3] = R
     Ad[3:, 3:] = R
-    Ad[3:, :3] = skew_rows(t[None])[0] @ R
+    Ad[3:, :3] = skew_matrix(t) @ R
     return Ad
 
 
@@ -98,7 +98,7 @@ def pose_pair_residual(T_camera_target: np.ndarray, stamps: np.ndarray, flange_s
     # P' = Exp(-xi) P for X' = X Exp(xi): rotation R_P Exp(-R_P^T w), translation t_P + [t_P]x w - v.
     D_left = np.zeros((n, 6, 6))
     D_left[:, :3, :3] = -Jri @ np.transpose(R_P, (0, 2, 1))
-    D_left[:, 3:, :3] = skew_rows(t_P)
+    D_left[:, 3:, :3] = skew_matrix(t_P)
     D_left[:, 3:, 3:] = -np.eye(3)
     H_T = np.zeros((n, 6, 6))
     H_T[:, :3, :3] = Jri

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.kinematics import MAX_JOINTS, Robot, cross_rows
+from eyesync.factors.kinematics import MAX_JOINTS, Robot, cross_rows, skew_matrix
 
 log = logging.getLogger(__name__)
 
@@ -77,21 +77,13 @@ def _frozen(a) -> np.ndarray:
     return a
 
 
-def _skew(a: np.ndarray) -> np.ndarray:
-    """``[a]x`` of (..., 3) vectors, shape (..., 3, 3)."""
-    K = np.zeros(np.shape(a)[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
-    return K
-
-
 def _so3_right_jacobian(r: np.ndarray) -> np.ndarray:
     """``Jr(r)`` (n, 3, 3) of rotation vectors (n, 3): ``Exp(r + dr) ~= Exp(r) Exp(Jr(r) dr)``."""
     th = np.linalg.norm(r, axis=-1)
     a = 0.5 * np.sinc(th / (2 * np.pi)) ** 2  # (1 - cos th) / th^2, exact at 0
     th3 = np.maximum(th, 1e-3) ** 3
     b = np.where(th < 1e-3, 1 / 6 - th**2 / 120, (th - np.sin(th)) / th3)  # (th - sin th) / th^3
-    K = _skew(r)
+    K = skew_matrix(r)
     return np.eye(3) - a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
@@ -152,7 +144,7 @@ class UrdfRobot:
         put("offsets", np.zeros(n) if self.offsets is None else np.reshape(self.offsets, (n,)))
         put("origin_corrections", np.zeros((n, 6)) if self.origin_corrections is None
             else np.reshape(self.origin_corrections, (n, 6)))
-        put("_K", _skew(self.axes))
+        put("_K", skew_matrix(self.axes))
         put("_nominal_frames", self.T_prefix @ self.origins)
         self._derive()
 
