@@ -78,15 +78,14 @@ class DenseMarginals:
         idx = self._index(keys)
         return self._cov[np.ix_(idx, idx)].copy()
 
-    def conditional_shift(self, key: int, entries: np.ndarray, value: np.ndarray) -> gtsam.VectorValues:
-        """The tangent step of every unknown to the Gaussian's mean given ``x[key][entries] = value``.
+    def conditional_shift(self, key: int, entries: np.ndarray, shift: np.ndarray) -> gtsam.VectorValues:
+        """The tangent step that moves ``x[key][entries]`` by ``shift`` and every other unknown to its mean
+        given that: ``dx = C_xd C_dd^-1 shift`` (the Gaussian's conditional mean, ``d`` the moved entries).
 
-        ``E[x | x_d = v] = x + C_xd C_dd^-1 (v - x_d)``, ``x_d`` read off this Gaussian's own point
-        (``value - x_d`` passed as ``value``: the shift of the held entries). Shapes: ``entries`` (d,)
-        indices into ``key``'s tangent, ``value`` (d,)."""
+        Shapes: ``entries`` (d,) indices into ``key``'s tangent, ``shift`` (d,)."""
         cols = np.arange(self._slices[key].start, self._slices[key].stop)[np.asarray(entries, dtype=np.intp)]
         C_xd = self._cov[:, cols]
-        step = C_xd @ np.linalg.solve(C_xd[cols], np.asarray(value, dtype=float))
+        step = C_xd @ np.linalg.solve(C_xd[cols], np.asarray(shift, dtype=float))
         out = gtsam.VectorValues()
         for k, s in self._slices.items():
             out.insert(k, step[s])

@@ -175,6 +175,25 @@ def test_board_marginals_give_marginal_information_from_their_square_root():
     assert m.log_det_information == pytest.approx(np.linalg.slogdet(H)[1], rel=1e-10)
 
 
+def test_conditional_shift_is_the_minimum_of_the_quadratic_with_some_entries_moved():
+    """``DenseMarginals.conditional_shift``: moving entries of one key by ``shift``, the others go where the
+    linearized cost is least given that, ``-H_ff^-1 H_fd shift`` (at an optimum, where the gradient is 0)."""
+    from eyesync.service.solver import levenberg_marquardt, marginals
+
+    graph, values = _pose_chain()
+    values, _ = levenberg_marquardt(graph, values)
+    m = marginals(graph, values)
+    entries, shift = np.array([0, 4]), np.array([2e-3, -1e-3])
+    step = m.conditional_shift(2, entries, shift)
+    dx = np.concatenate([step.at(k) for k in range(4)])  # the ordering 0..3: the Hessian's below
+    H = np.array(graph.linearize(values).hessian(_ordering(values))[0])
+    held = 12 + entries
+    free = np.setdiff1d(np.arange(24), held)
+    np.testing.assert_allclose(dx[held], shift, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(dx[free], -np.linalg.solve(H[np.ix_(free, free)], H[np.ix_(free, held)] @ shift),
+                               rtol=1e-7, atol=1e-12)
+
+
 def test_dense_solve_result_marginal_information_is_the_schur_complement_of_its_hessian():
     from eyesync.service.dense_solver import levenberg_marquardt_dense
 
