@@ -20,8 +20,8 @@ def test_long_passes_are_counted_by_threshold_and_by_the_phase_that_took_most():
 
 def test_a_running_service_reports_its_worker_passes_and_its_batch_solver_ready(tmp_path):
     cfg = ServiceConfig(robot="wt", zenoh=ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]), log_dir=tmp_path)
+    t0 = time.monotonic()  # before the start: the worker's time counts from its thread's start
     with EyesyncService(cfg) as service:
-        t0 = time.monotonic()
         time.sleep(0.5)
         first = service.status()["worker"]
         time.sleep(0.3)
