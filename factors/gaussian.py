@@ -172,12 +172,18 @@ def covariance(A: np.ndarray, *, names=None, pseudo: bool = False) -> np.ndarray
     return ((V / np.maximum(w, 1e-12 * w.max())) @ V.T) / np.outer(d, d)
 
 
+def others(keep, n: int) -> np.ndarray:
+    """The indices of ``range(n)`` not in ``keep``, in order (np.setdiff1d loads numpy.ma: ~20 ms of a solve)."""
+    kept = set(np.asarray(keep, dtype=int).ravel().tolist())
+    return np.array([j for j in range(n) if j not in kept], dtype=np.intp)
+
+
 def _index(keep, n: int) -> tuple[np.ndarray, np.ndarray]:
     keep = np.asarray(keep, dtype=int).ravel()
-    kept = set(keep.tolist())  # sets, not np.unique / np.setdiff1d: those load numpy.ma (~15 ms of a solve)
-    if len(kept) != len(keep) or (len(keep) and (keep.min() < 0 or keep.max() >= n)):
+    # a set, not np.unique: that loads numpy.ma too
+    if len(set(keep.tolist())) != len(keep) or (len(keep) and (keep.min() < 0 or keep.max() >= n)):
         raise EyesyncError(f"marginal: indices must be distinct and in [0, {n}), got {keep.tolist()}")
-    return keep, np.array([j for j in range(n) if j not in kept], dtype=int)
+    return keep, others(keep, n)
 
 
 def marginal_information(A: np.ndarray, keep, *, names=None) -> np.ndarray:

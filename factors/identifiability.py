@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eyesync.factors.gaussian import others
+
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,7 @@ def identifiable_subset(F: np.ndarray, names: tuple[str, ...], prior_sigma: np.n
     piv, added = greedy_pivots(F)
     rank = int(np.sum(added[piv] >= min_information))
     sel = np.sort(piv[:rank])
-    rest = np.array([j for j in range(m) if j not in set(sel.tolist())], dtype=np.intp)  # np.setdiff1d loads numpy.ma
+    rest = others(sel, m)
     sig = np.asarray(prior_sigma, dtype=float)
     # What each selected parameter absorbs of a left-out one j: F_SS a = F_Sj (scaled), so that
     # moving u_j is, to the data, moving u_S by a u_j; in physical units p_k carries (a_kj s_k / s_j) p_j.

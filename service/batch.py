@@ -126,7 +126,6 @@ def estimates_over_time(path: str | Path, final: dict, config: EstimatorConfig |
     A cut the data do not solve yet (no Setup, no camera data, a singular system) gives no Estimate:
     the plot starts later. A ROS 2 bag has no log times here: ``final`` alone, at its stamp.
     """
-
     records = [] if is_rosbag(path) else list(read_log(path, on_problem=lambda why: None))  # reported already
     return _estimates_over_records(records, final, config, steps, str(path))
 
@@ -282,7 +281,6 @@ def solve_joined(paths: list[str], out_dir: str, name: str, config: EstimatorCon
     restart), and so is this one. ROS 2 bags are refused (solve each on its own). A failure is returned,
     not raised, as ``solve_logs`` does; ``progress`` gets one line for it and one per skipped part.
     """
-
     t0 = time.perf_counter()
     paths = [p for p in paths if not Path(p).name.endswith(ESTIMATES_SUFFIX)]  # written by --log-estimates
     label = f"the {len(paths)} logs joined"

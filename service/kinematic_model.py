@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from eyesync.factors.gaussian import others
 from eyesync.factors.identifiability import Identifiability, data_information, identifiable_subset
 from eyesync.service.graph import (OFFSETS_KEY, BoardStart, BoardView, MovingView, Problem, ProblemSpec, board_start,
                            build_board_problem, candidate_params, correction_prior_sigmas, kinematic_params)
@@ -101,7 +102,7 @@ def _on_gauge(fit: BoardFit, selected: tuple[int, ...]) -> tuple[gtsam.Values, n
     Returns the start and the chosen corrections (``OFFSETS_KEY``'s new layout), or none when none is chosen.
     """
     c = fit.values.atVector(OFFSETS_KEY)
-    left_out = np.array([j for j in range(len(c)) if j not in set(selected)], dtype=np.intp)
+    left_out = others(selected, len(c))
     start = fit.values
     if len(left_out):
         start = fit.values.retract(fit.marginals.conditional_shift(OFFSETS_KEY, left_out, -c[left_out]))
