@@ -39,7 +39,7 @@ if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 
 from provenance import git_describe, run_meta, write_json  # noqa: E402
-from eyesync.factors.kernels import load_cached  # noqa: E402
+from eyesync.factors.kernels import frame_fold, load_cached  # noqa: E402
 from eyesync.service.estimator import Estimator  # noqa: E402
 from eyesync.service.incremental import IncrementalLine  # noqa: E402
 from eyesync.service.messages import parse  # noqa: E402
@@ -124,6 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     git, t0 = git_describe(), time.perf_counter()
     load_cached()  # as the service does at its start: else the first fold loads the fold kernels' code (~0.1 s)
+    frame_fold.prepare()  # ... and its one-call fold (compiled on a fresh cache)
     two_laps = simulate_line(LineScenario(seed=4, line_length=0.6, laps=2, n_board_views=8)).messages
     one_lap = simulate_line(LineScenario(seed=4, line_length=0.6, laps=1, n_board_views=8)).messages
     n_lines = sum(t == "camera/line" for t, _, _ in two_laps)

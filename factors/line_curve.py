@@ -186,9 +186,7 @@ class ReferenceCurve:
         its reference; a live frame's ~20 small calls).
         """
         if s_guess is None:
-            _, i = self.tree.query(p2)
-            i = np.minimum(i, len(self.s) - 2)
-            s_guess = self.s[i]
+            s_guess = self.nearest_vertex_s(p2)
         if compiled:
             from eyesync.factors.kernels import fold as kernel, writable
 
@@ -206,6 +204,12 @@ class ReferenceCurve:
         ds = np.einsum("ij,ij->i", p2 - self.xy[i], t)
         s = np.minimum(np.maximum(self.s[i] + ds, 0.0), self.s[-1])
         return s, self.xy[i] + t * (s - self.s[i])[:, None], t, np.column_stack([-t[:, 1], t[:, 0]])
+
+    def nearest_vertex_s(self, p2: np.ndarray) -> np.ndarray:
+        """Arc lengths (N,) of the vertices nearest to points (N, 2) (the last one's segment for the end):
+        ``foot``'s search start when it has none."""
+        _, i = self.tree.query(p2)
+        return self.s[np.minimum(i, len(self.s) - 2)]
 
     def basis(self, s: np.ndarray):
         """Uniform cubic B-spline: coefficient indices (N, 4), weights (N, 4), d weights / ds (N, 4)."""

@@ -41,7 +41,7 @@ from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import half_window_for_step
 from eyesync.factors.gaussian import (GaussianPrior, NotPositiveDefinite, covariance, information_from_covariance,
                                       scaled_cholesky)
-from eyesync.factors.line_curve import ReferenceCurve
+from eyesync.factors.line_curve import _BSPLINE, _BSPLINE_D, ReferenceCurve
 from eyesync.service.estimate import hand_eye_covariance_flange
 from eyesync.service.graph import COEF_KEY
 from eyesync.service.line_problem import line_images_from, line_points_at
@@ -55,6 +55,7 @@ from eyesync.service.messages import LineDetection
 # past its ends, so their residuals would be wrong.
 _END_MARGIN = 2e-3
 _MIN_POINTS = 5  # points a frame needs inside the reference to be folded in
+_ONE_CALL_IMAGES = 16  # images one call of ``factors.kernels.frame_fold`` folds at most (a refold's chunk is 12)
 # Frames on line past an end of the reference (the first pass along a cable) continue it live:
 _MIN_CONTINUE = 8  # points past the end needed
 _MAX_GAP = 0.01  # m: points farther from the end than this are another piece of line, joined across the gap
@@ -271,6 +272,8 @@ class IncrementalLine:
         self.relinearized_frames = 0  # frames the pass this one is (``relinearized``) was made to fold again
         self._shift = 0  # index of the anchor's first curve coefficient in self.coefs (a curve continued before its start)
         self.refolded = 0  # frames the further passes since the anchor folded again (``relinearization_due``)
+        self.one_call = True  # fold in one kernel call where it applies (``_fold_in_one_call``); False: the chain
+        self._one_call_args: tuple | None = None  # its constant arguments, made at the first fold (() : none apply)
 
     @property
     def n_cal(self) -> int:
@@ -306,6 +309,10 @@ class IncrementalLine:
         st = a.state
         if a.system.curve is None and self.frames >= _MAX_FRAMES_BEFORE_LINE_SOLVE:
             return FrameFold(len(dets))
+        if self.curve is not None and self.one_call:
+            got = self._fold_in_one_call(dets, joints)
+            if got is not None:
+                return got
         system = self._system
         system.joints = joints  # (its images were cleared after the last fold: ``fold``)
         system.refresh_noise()
@@ -338,6 +345,79 @@ class IncrementalLine:
         system.evaluate(self._state, jacobians=True, flange=flange, into=self._sums())
         self.frames += len(keep)
         return FrameFold(len(dets), tuple(keep.tolist()))
+
+    def _fold_in_one_call(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold | None:
+        """``_fold`` as one kernel call (``factors.kernels.frame_fold``); None where the chain of kernels below must
+        fold them (nothing was added): a continuation of the reference may be due, a URDF robot, the numpy
+        references asked for, the kernel not compiled yet in this process (``frame_fold.prepare``).
+
+        The kernels are the chain's: the sums are the same to rounding (tests/test_frame_fold.py). One call
+        because a fold in the live service runs on cold caches, where each layer of calls costs several times
+        what it does back to back (docs/benchmarks.md, "Per-frame update").
+        """
+        from eyesync.factors.kernels import I8, frame_fold, writable
+
+        if len(dets) > _ONE_CALL_IMAGES or not frame_fold.ready():
+            return None
+        args = self._constant_args()
+        if args is None:
+            return None
+        if len(dets) == 1:
+            pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=I8)
+            t = np.array([dets[0].stamp])
+        else:
+            pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
+            counts, t = np.array([len(d.points) for d in dets], dtype=I8), np.array([d.stamp for d in dets])
+        st, curve = self._state, self.curve
+        t, js, jq, s_guess = t + st.dt, writable(joints[0]), writable(joints[1]), self._s_last
+        for _ in range(2):
+            status, s, kept, band, p2 = frame_fold.fold_frames(
+                pix, counts, t, js, jq, *args[0], writable(st.coefs), *args[1], writable(curve.xy), writable(curve.s),
+                writable(curve.seg_tangent), float(curve.knot_spacing), int(curve.n_coefficients), _BSPLINE,
+                _BSPLINE_D, s_guess, _END_MARGIN, _MIN_CONTINUE, _MIN_POINTS, *args[2], self._H, self.eta, self.n_cal)
+            if status != frame_fold.NEEDS_FEET:
+                break
+            s_guess = curve.nearest_vertex_s(p2)  # no search start: as ``ReferenceCurve.foot`` without one
+        if status == frame_fold.NEEDS_CHAIN:
+            return None
+        if status == frame_fold.OUTSIDE_JOINTS:
+            raise EyesyncError("an exposure time lies outside the joint states received")
+        self._H_stale = True
+        self._s_last = s
+        keep = np.flatnonzero(kept)
+        if not len(keep):
+            return FrameFold(len(dets))
+        self._band = max(self._band, int(band))
+        self.frames += len(keep)
+        return FrameFold(len(dets), tuple(keep.tolist()))
+
+    def _constant_args(self) -> tuple | None:
+        """``fold_frames``' arguments that stay for this linearization point (None: the kernel does not apply)."""
+        if self._one_call_args is not None:
+            return self._one_call_args or None
+        from eyesync.factors.exposure import FIT_HALF_SPAN_S, MIN_HALF_WINDOW, dh_arrays
+        from eyesync.factors.kernels import I8, writable
+        from eyesync.factors.kernels.line import ROBUST_CODES
+        from eyesync.factors.kinematics import Robot
+
+        system, st, a = self._system, self._state, self.anchor
+        if not (system.compiled and isinstance(system.robot, Robot) and system.robust in ROBUST_CODES):
+            self._one_call_args = ()
+            return None
+        dh, T_last, joint_cols = dh_arrays(system.robot)
+        if st.c is not None and len(system.params):  # the corrections, as exposure_flange_poses adds them
+            delta = np.zeros(system.robot.n_params)
+            delta[list(system.params)] = st.c
+            dh = dh + delta.reshape(-1, 4)
+        theta = st.theta if st.theta is not None else a.theta
+        plane = system.plane
+        self._one_call_args = (
+            (FIT_HALF_SPAN_S, MIN_HALF_WINDOW, float(a.outlier_px), dh, bool(system.robot.modified), T_last, joint_cols,
+             np.array(system.params, dtype=I8), writable(theta), float(a.skew), st.theta is not None, writable(st.X),
+             float(st.dz), float(st.da)),
+            (writable(plane.normal), float(plane.offset), writable(plane.E)),
+            (float(system.pixel_sigma), ROBUST_CODES[system.robust], float(system.robust_k), float(system.joint_sigma)))
+        return self._one_call_args
 
     def _start_reference(self, p2: np.ndarray) -> bool:
         """A first reference through points (P, 2): a quadratic along their main axis (the anchor had no line)."""

@@ -1087,12 +1087,21 @@ class _Recent:
 
 
 def _load_kernels_and_freeze(done: threading.Event) -> None:
-    """``load_cached``, then ``gc.freeze()`` of what numba made loading them (~80k objects).
+    """``load_cached``, the live fold's one-call kernel (``frame_fold.prepare``: compiled here, beside the worker,
+    the first time on a machine), then ``gc.freeze()`` of what numba made loading them (~80k objects).
 
     Not ``freeze_heap``'s full collection first: run here, beside the worker, it held the GIL ~40 ms (a quiet
     machine) to free ~10 objects; frozen, those stay (a few hundred bytes, once).
     """
     load_cached()
+    try:
+        from eyesync.factors.kernels import frame_fold
+
+        seconds = frame_fold.prepare()
+        if seconds > 1.0:
+            log.info("live fold kernel compiled in %.0f s (cached for the next start)", seconds)
+    except Exception as err:  # noqa: BLE001 - an optimisation only: the folds keep the chain of kernels
+        log.warning("live fold kernel not compiled (the folds take the chain of kernels): %s", err)
     gc.freeze()
     done.set()
 

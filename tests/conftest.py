@@ -14,6 +14,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 EXAMPLES = Path(__file__).resolve().parents[2] / "shared" / "examples"
 
 
+def pytest_sessionstart(session):
+    """The live fold's one-call kernel compiled (or loaded from numba's cache) once, before any test starts a
+    service: on a fresh clone every service started would compile it beside its worker (~20 s of CPU each,
+    ``frame_fold.prepare``) and fold with the chain of kernels meanwhile."""
+    from eyesync.factors.kernels import frame_fold
+
+    frame_fold.prepare()
+
+
 @pytest.fixture
 def examples_dir() -> Path:
     if not EXAMPLES.is_dir():

@@ -152,6 +152,16 @@ def test_frame_normal_kernel_equals_numpy(seed, robust, theta, n_img, monkeypatc
     _close(again.H_cal, ref2.H_cal)
 
 
+def _counted(fold_in_one_call, calls: list):
+    """``IncrementalLine._fold_in_one_call`` that appends to ``calls`` whether it folded (None: left to the chain)."""
+    def counted(dets, joints):
+        got = fold_in_one_call(dets, joints)
+        calls.append(got is not None)
+        return got
+
+    return counted
+
+
 @pytest.mark.parametrize("intrinsics_sigma", [None, {"f": 5.0, "c": 5.0, "dist": 0.01}])
 def test_fold_kernels_equal_numpy_end_to_end(intrinsics_sigma):
     """Frames folded live from the board solution (the first starts the curve, the others continue it), with
@@ -177,14 +187,21 @@ def test_fold_kernels_equal_numpy_end_to_end(intrinsics_sigma):
     dets = [parse(t, json.dumps(p).encode()) for t, _, p in log[lines[0]:lines[40] + 1] if t == "camera/line"]
     anchor = est.last_line_anchor
     assert (anchor.state.theta is not None) == (intrinsics_sigma is not None)
-    lives = []
-    for compiled in (True, False):
+    from eyesync.factors.kernels import frame_fold
+
+    frame_fold.prepare()
+    lives, one_calls = [], []
+    for compiled, one_call in ((True, True), (True, False), (False, False)):  # one call, the chain, numpy
         system = dataclasses.replace(anchor.system, compiled=compiled)
         live = IncrementalLine(dataclasses.replace(anchor, system=system))
+        live.one_call = one_call
+        live._fold_in_one_call = _counted(live._fold_in_one_call, one_calls)
         for d in dets:
             live.fold([d], joints)
         lives.append(live)
-    got, ref = lives
-    assert got.frames == ref.frames == len(dets) and got.curve.n_coefficients == ref.curve.n_coefficients
-    for name in ("H", "eta", "info", "coefs"):
-        _close(getattr(got, name), getattr(ref, name))
+    assert one_calls == [True] * (len(dets) - 1)  # the first frame starts the curve (the chain); the rest, one call
+    ref = lives[-1]
+    for got in lives[:-1]:
+        assert got.frames == ref.frames == len(dets) and got.curve.n_coefficients == ref.curve.n_coefficients
+        for name in ("H", "eta", "info", "coefs"):
+            _close(getattr(got, name), getattr(ref, name))

@@ -26,7 +26,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers", "fold", "arrow")  # callees first
+MODULES = ("small", "dh", "exposure", "line", "normal", "board", "outliers", "fold", "frame_fold", "arrow")  # callees first
 
 
 def load_cached() -> int:
