@@ -348,7 +348,7 @@ class IncrementalLine:
 
     def _fold_in_one_call(self, dets: list[LineDetection], joints: tuple[np.ndarray, np.ndarray]) -> FrameFold | None:
         """``_fold`` as one kernel call (``factors.kernels.frame_fold``); None where the chain of kernels below must
-        fold them (nothing was added): a continuation of the reference may be due, a URDF robot, the numpy
+        fold them (nothing was added): too few joint states for the exposure fit, a URDF robot, the numpy
         references asked for, the kernel not compiled yet in this process (``frame_fold.prepare``).
 
         The kernels are the chain's: the sums are the same to rounding (tests/test_frame_fold.py). One call
@@ -368,16 +368,22 @@ class IncrementalLine:
         else:
             pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
             counts, t = np.array([len(d.points) for d in dets], dtype=I8), np.array([d.stamp for d in dets])
-        st, curve = self._state, self.curve
-        t, js, jq, s_guess = t + st.dt, writable(joints[0]), writable(joints[1]), self._s_last
-        for _ in range(2):
+        t, js, jq, s_guess = t + self._state.dt, writable(joints[0]), writable(joints[1]), self._s_last
+        min_continue = _MIN_CONTINUE
+        for _ in range(3):
+            st, curve = self._state, self.curve
             status, s, kept, band, p2 = frame_fold.fold_frames(
                 pix, counts, t, js, jq, *args[0], writable(st.coefs), *args[1], writable(curve.xy), writable(curve.s),
                 writable(curve.seg_tangent), float(curve.knot_spacing), int(curve.n_coefficients), _BSPLINE,
-                _BSPLINE_D, s_guess, _END_MARGIN, _MIN_CONTINUE, _MIN_POINTS, *args[2], self._H, self.eta, self.n_cal)
-            if status != frame_fold.NEEDS_FEET:
+                _BSPLINE_D, s_guess, _END_MARGIN, min_continue, _MIN_POINTS, *args[2], self._H, self.eta, self.n_cal)
+            if status == frame_fold.NEEDS_FEET:
+                s_guess = curve.nearest_vertex_s(p2)  # no search start: as ``ReferenceCurve.foot`` without one
+            elif status == frame_fold.PAST_END and min_continue == _MIN_CONTINUE:
+                # Line past an end: the reference continued in Python, then the fold on it (its feet the search start)
+                s_guess = self._continue_reference(p2)[0]
+                min_continue = len(p2) + 1
+            else:
                 break
-            s_guess = curve.nearest_vertex_s(p2)  # no search start: as ``ReferenceCurve.foot`` without one
         if status == frame_fold.NEEDS_CHAIN:
             return None
         if status == frame_fold.OUTSIDE_JOINTS:

@@ -82,9 +82,10 @@ def test_one_call_fold_equals_the_chain(three_quarters, per_call, corrections):
     assert len({len(d.points) for d in dets}) > 1
 
 
-def test_new_line_continued_by_the_chain_and_folded_by_the_one_call():
-    """A lap folded from the board solution: the frames past an end of the reference go to the chain, which
-    continues it; every other frame is one call, and the sums are the chain's alone."""
+def test_new_line_continued_in_python_and_folded_by_the_one_call():
+    """A lap folded from the board solution: the frames past an end of the reference continue it in Python
+    between two calls (``PAST_END``); every fold is one call, and the sums, the curve and its coefficients are
+    the chain's."""
     import json
 
     from eyesync.service.estimator import Estimator
@@ -111,8 +112,9 @@ def test_new_line_continued_by_the_chain_and_folded_by_the_one_call():
             live.fold([d], joints)
         lives.append(live)
     assert lives[0].added_coefs == lives[1].added_coefs > 0  # the reference was continued
-    assert 0 < calls.count(False) < 0.1 * len(dets) and calls.count(True) > 0.8 * len(dets)
+    assert calls == [True] * (len(dets) - 1)  # all but the first, which starts the curve
     _assert_same(*lives)
+    np.testing.assert_array_equal(lives[0].curve.xy, lives[1].curve.xy)
 
 
 def test_a_fold_outside_the_joint_states_raises_and_adds_nothing(three_quarters):

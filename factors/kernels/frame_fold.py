@@ -7,7 +7,7 @@ caches cold and each layer costs 3-10x as much (a 1-us numba call ~60 us, a 1-us
 host runs other work on the core meanwhile; ``benchmarks/live_fold.py --gap-ms 20``). This kernel is that
 chain in one call: the same kernels, called in the same order on the same arrays, so its sums equal the
 chain's (tests/test_frame_fold.py, to 1e-10), which stays the reference and the path for what this one
-leaves to it (``NEEDS_CHAIN``).
+leaves to it (``NEEDS_CHAIN``). Continuing the reference past its ends stays in Python (``PAST_END``).
 
 Its cost is compile time: a kernel that calls other kernels compiles them again into itself (~10 s of CPU
 on a fresh cache, once per machine: ``cache=True``). numba's cache checks only this file: after an edit
@@ -28,8 +28,9 @@ from eyesync.factors.kernels.outliers import image_outliers
 
 FOLDED = 0  # the frames' blocks were added (those kept: ``kept``)
 OUTSIDE_JOINTS = 1  # an exposure time lies outside the joint states: nothing added
-NEEDS_CHAIN = 2  # nothing added: the kernel chain must fold these (points past an end of the reference, which
-# it may continue; too few joint states for the exposure fit)
+NEEDS_CHAIN = 2  # nothing added: too few joint states for the exposure fit; the chain of kernels must fold these
+PAST_END = 4  # nothing added: ``min_continue`` points or more lie past an end of the reference (``p2`` returned):
+# continue it (``IncrementalLine._continue_reference``) and call again, with ``min_continue`` above the count
 NEEDS_FEET = 3  # nothing added: ``s_guess`` is not one per point (the last frame had another count) and the
 # reference is too long to scan; call again with the search start of the points ``p2`` returned
 # (``ReferenceCurve.nearest_vertex_s``, a KD-tree query)
@@ -144,7 +145,7 @@ def fold_frames(pix, counts, t, js, jq, half_span, min_half_window, outlier_px,
         if s[k] <= end_margin:
             past_start += 1
     if past_end >= min_continue or past_start >= min_continue:
-        return NEEDS_CHAIN, np.zeros(0), no_kept, 0, none
+        return PAST_END, np.zeros(0), no_kept, 0, p2
     # The images (``line_images_from``), those with enough points inside the reference
     k_px = pixels_per_metre(theta[0], R, cc, depth, nrm, normal, offset, E)
     inside = np.empty(P, dtype=np.bool_)
