@@ -33,7 +33,7 @@ import numpy as np
 
 from eyesync.factors.camera import project
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.line_factor import adjoint
+from eyesync.factors.kinematics import adjoint
 from eyesync.factors.robust import robust_scaling, scale_jacobians
 
 
@@ -118,13 +118,30 @@ class FlangeOffsets:
         self.flange_keys, self.key_corrections = list(flange_keys), key_corrections
         self.params = tuple(params) if key_corrections is not None else ()
         self.idx = np.asarray(self.params, dtype=np.intp)
-        T0, J0 = (robot.dh_jacobian_batch(self.q) if len(self.q)
-                  else (np.zeros((0, 4, 4)), np.zeros((0, 6, robot.n_params))))
-        J_q = J0[:, :, list(robot.offset_indices)]  # the joint-offset columns are the joint columns
-        self.covariance = joint_sigma**2 * (J_q @ np.swapaxes(J_q, 1, 2)) + 1e-18 * np.eye(6)
-        self._T0 = T0  # FK at the Setup's robot
+        self.joint_sigma = joint_sigma
+        # FK at the Setup's robot and the covariances, made when first asked for (``graph.flange_poses`` needs
+        # only the FK: the Jacobian for the covariances was ~0.5 ms of a 20-view solve)
+        self._T0 = self._covariance = None
         self._at = None  # (bytes of c, jacobians) of the FK below
         self._T = self._J = None
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(V, 6, 6) of each view's ``xi_i``."""
+        if self._covariance is None:
+            robot = self.robot
+            T0, J0 = (robot.dh_jacobian_batch(self.q) if len(self.q)
+                      else (np.zeros((0, 4, 4)), np.zeros((0, 6, robot.n_params))))
+            J_q = J0[:, :, list(robot.offset_indices)]  # the joint-offset columns are the joint columns
+            self._covariance = self.joint_sigma**2 * (J_q @ np.swapaxes(J_q, 1, 2)) + 1e-18 * np.eye(6)
+            self._T0 = T0 if self._T0 is None else self._T0
+        return self._covariance
+
+    def _nominal(self) -> np.ndarray:
+        """FK (V, 4, 4) of every view at the Setup's robot."""
+        if self._T0 is None:
+            self._T0 = self.robot.fk_batch(self.q) if len(self.q) else np.zeros((0, 4, 4))
+        return self._T0
 
     def prior(self, i: int) -> gtsam.PriorFactorVector:
         """View ``i``'s joint noise: ``xi_i ~ N(0, covariance[i])``, linear (a C++ factor)."""
@@ -138,7 +155,7 @@ class FlangeOffsets:
         if self._at is not None and self._at[0] == at[0] and (self._at[1] or not jacobians):
             return self._T, self._J
         if not self.params:
-            self._T, self._J = self._T0, np.zeros((len(self.q), 6, 0))
+            self._T, self._J = self._nominal(), np.zeros((len(self.q), 6, 0))
         else:
             delta = np.zeros(self.robot.n_params)
             delta[self.idx] = c

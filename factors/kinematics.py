@@ -393,6 +393,24 @@ def skew_matrix(a: np.ndarray) -> np.ndarray:
     return K
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """GTSAM's ``Pose3.AdjointMap`` of (..., 4, 4) matrices: (..., 6, 6) for ``[w, v]``."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = skew_matrix(t) @ R
+    return A
+
+
+def se3_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (4, 4): ``[R^T, -R^T t]`` (np.linalg.inv costs ~20 us per live frame)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
 def param_name(index: int) -> str:
     """``"theta_offset_3"`` etc. (joints 1-based) of a DH correction index."""
     return f"{DH_PARAMS[index % 4]}_{index // 4 + 1}"

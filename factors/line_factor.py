@@ -42,7 +42,7 @@ import numpy as np
 
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import exposure_flange_poses
-from eyesync.factors.kinematics import Robot, cross_rows, skew_matrix
+from eyesync.factors.kinematics import Robot, adjoint, cross_rows, se3_inverse
 from eyesync.factors.line_curve import _BSPLINE, _BSPLINE_D, PlaneFrame, ReferenceCurve
 from eyesync.factors.robust import sqrt_weights
 
@@ -92,24 +92,6 @@ class LineImages:
         """The points ``sel`` (a slice or a (P,) mask) with their new image indices and the images' stamps."""
         return LineImages(self.rays[sel], image, stamps, self.k_px[sel], self.height0[sel],
                           None if self.drays_dtheta is None else self.drays_dtheta[sel], self.theta0)
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """GTSAM's ``Pose3.AdjointMap`` of (..., 4, 4) matrices: (..., 6, 6) for ``[w, v]``."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    A = np.zeros(T.shape[:-2] + (6, 6))
-    A[..., :3, :3] = R
-    A[..., 3:, 3:] = R
-    A[..., 3:, :3] = skew_matrix(t) @ R
-    return A
-
-
-def _se3_inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform (4, 4): ``[R^T, -R^T t]`` (np.linalg.inv costs ~20 us per live frame)."""
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def rot_z(a: float) -> np.ndarray:
@@ -239,7 +221,7 @@ def _line_residuals_numpy(images: LineImages, rays: np.ndarray, k_px: np.ndarray
     de_cam *= k[:, None]
     de_cam[:, 3:] -= (e / H)[:, None] * n_cam  # rho moves with the height: d H / d v = n_cam
     # T_cam = T_bf X Rz(da): xi_cam = Ad((X Rz)^-1) xi_bf = Ad(Rz^-1) xi_X; d/d da is e_z.
-    de_bf = de_cam @ adjoint(_se3_inverse(XR))
+    de_bf = de_cam @ adjoint(se3_inverse(XR))
     m = J_c.shape[2]
     n_th = images.drays_dtheta.shape[2] if with_theta else 0
     J_cal = np.empty((len(e), 9 + m + n_th))
@@ -282,7 +264,7 @@ def _line_residuals_compiled(images: LineImages, rays: np.ndarray, k_px: np.ndar
         int(curve.n_coefficients),
         _BSPLINE, _BSPLINE_D, np.ascontiguousarray(coefs, dtype=float), np.ascontiguousarray(s_guess, dtype=float),
         float(pixel_sigma), kernel.ROBUST_CODES[robust], float(robust_k), bool(jacobians),
-        adjoint(_se3_inverse(XR)), adjoint(rot_z(-da)), np.ascontiguousarray(V, dtype=float),
+        adjoint(se3_inverse(XR)), adjoint(rot_z(-da)), np.ascontiguousarray(V, dtype=float),
         np.ascontiguousarray(J_c, dtype=float), drays, n_th)
     if not jacobians:
         return LineEvaluation(e, robust_w=rw, s=s)

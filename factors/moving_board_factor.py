@@ -17,8 +17,7 @@ import numpy as np
 from eyesync.factors.board_factor import board_residual
 from eyesync.factors.errors import EyesyncError
 from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
-from eyesync.factors.kinematics import Robot
-from eyesync.factors.line_factor import _se3_inverse, adjoint
+from eyesync.factors.kinematics import Robot, adjoint, se3_inverse
 
 
 def moving_board_residual(uv, p_target, joints, *, stamp: float, robot: Robot, params, X: gtsam.Pose3,
@@ -93,7 +92,7 @@ def _board_compiled(uv, p_target, X: gtsam.Pose3, T_base_flange: np.ndarray, T_b
         raise EyesyncError(f"robust kind must be one of {tuple(ROBUST_CODES)}, got {robust!r}")
     X_m = X.matrix()
     T_base_camera = T_base_flange @ X_m
-    T_camera_target = _se3_inverse(T_base_camera) @ T_base_target.matrix()
+    T_camera_target = se3_inverse(T_base_camera) @ T_base_target.matrix()
     e, J_ct, J_theta = kernel.board_points(
         np.ascontiguousarray(T_camera_target[:3, :3]), np.ascontiguousarray(T_camera_target[:3, 3]), p_target, uv,
         np.ascontiguousarray(theta, dtype=float), float(skew), float(pixel_sigma), ROBUST_CODES[robust],
@@ -102,8 +101,8 @@ def _board_compiled(uv, p_target, X: gtsam.Pose3, T_base_flange: np.ndarray, T_b
         return e, None
     # GTSAM's chain rules: between's d/d T_base_camera is -Ad(T_camera_target^-1); compose's d/d X is I,
     # d/d T_base_flange is Ad(X^-1).
-    J_bc = -J_ct @ adjoint(_se3_inverse(T_camera_target))
-    return e, {"X": J_bc, "T_base_flange": J_bc @ adjoint(_se3_inverse(X_m)), "T_base_target": J_ct,
+    J_bc = -J_ct @ adjoint(se3_inverse(T_camera_target))
+    return e, {"X": J_bc, "T_base_flange": J_bc @ adjoint(se3_inverse(X_m)), "T_base_target": J_ct,
                "theta": J_theta}
 
 

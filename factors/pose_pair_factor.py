@@ -25,7 +25,7 @@ import gtsam
 import numpy as np
 
 from eyesync.factors.flange_interpolation import interpolate_flange
-from eyesync.factors.kinematics import skew_matrix
+from eyesync.factors.kinematics import adjoint, se3_inverse, skew_matrix
 from eyesync.factors.robust import robust_scaling, scale_jacobians
 
 
@@ -38,17 +38,6 @@ def so3_right_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     # 1/th^2 - (1 + cos th) / (2 th sin th); its series near 0 is 1/12 + th^2/720.
     c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)))
     return np.eye(3) + 0.5 * S + c[:, None, None] * (S @ S)
-
-
-def _adjoint_inverse(X: np.ndarray) -> np.ndarray:
-    """``Ad_{X^-1}`` (6, 6) in GTSAM's ``[w, v]`` order."""
-    R = X[:3, :3].T
-    t = -R @ X[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[3:, 3:] = R
-    Ad[3:, :3] = skew_matrix(t) @ R
-    return Ad
 
 
 def pose_pair_residual(T_camera_target: np.ndarray, stamps: np.ndarray, flange_stamps: np.ndarray,
@@ -104,7 +93,7 @@ def pose_pair_residual(T_camera_target: np.ndarray, stamps: np.ndarray, flange_s
     H_T[:, :3, :3] = Jri
     H_T[:, 3:, 3:] = R_P
     # A' = A Exp(xi_A) acts on P as X's perturbation by Ad_{X^-1} xi_A.
-    H_A = D_left @ _adjoint_inverse(X)
+    H_A = D_left @ adjoint(se3_inverse(X))
     H = {"X": D_left, "T_base_target": H_T, "T_base_flange": H_A, "dt": H_A @ V[:, :, None], "s": s}
     return e, H
 
