@@ -682,6 +682,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         "drained": drained == "drained", "drain_state": drained, "drain_s": t_drained - t_published,
         "update_source": update_source, "update_s": status.get(update_source),
         "update_cpu_s": status.get("frame_update_cpu_s"),  # the same folds' CPU time in the worker thread
+        "worker_scheduling": status.get("worker_scheduling"),  # SCHED_FIFO or the normal scheduler (serve's flag)
         "service_updates": status.get("updates"),
         "service_publish_s": status.get("publish_s"), "service_batch_solve_s": status.get("batch_solve_s"),
         "service_batch_adopt_s": status.get("batch_adopt_s"),
@@ -835,7 +836,8 @@ def report(result: dict) -> str:
         cpu = r.get("update_cpu_s")
         if cpu:  # the wall time beyond it is the machine's: the worker descheduled or waiting for the GIL
             lines.append(f"{speed} per-frame update, CPU time of the worker thread p50 / p99 / max (ms): "
-                         f"{_ms(cpu, 'p50')} / {_ms(cpu, 'p99')} / {_ms(cpu, 'max')}")
+                         f"{_ms(cpu, 'p50')} / {_ms(cpu, 'p99')} / {_ms(cpu, 'max')}; the worker under "
+                         f"{r.get('worker_scheduling') or 'the normal scheduler'}")
     if result.get("memory_run"):
         mr = result["memory_run"]
         lines.append("")

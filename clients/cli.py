@@ -305,7 +305,7 @@ def _cmd_serve(args) -> int:
     cfg = ServiceConfig(robot=args.robot, prefix=args.prefix, zenoh=_zenoh_options(args),
                         log_dir=Path(args.log_dir) if args.log_dir else None, min_period=args.min_period, setup=setup,
                         relinearize_period=args.relinearize_period, relinearize_duty=args.relinearize_duty,
-                        batch_nice=args.batch_nice,
+                        batch_nice=args.batch_nice, worker_priority=args.realtime_priority,
                         rotate_bytes=int(args.rotate_mb * 2**20),
                         batch_line_frames=args.batch_line_frames,
                         profile=Path(args.profile) if args.profile else None, allow_second=args.allow_second,
@@ -638,6 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="at most this fraction of the time in background batch solves (0-1]")
     sv.add_argument("--batch-nice", type=int, default=5,
                     help="niceness of the background batch solver process (live updates first)")
+    sv.add_argument("--realtime-priority", type=int, default=10, choices=range(0, 100), metavar="0-99",
+                    help="SCHED_FIFO priority of the worker thread where permitted (0: the normal scheduler)")
     sv.add_argument("--rotate-mb", type=_positive_float, default=256.0, help="start a new log file after this many MB")
     sv.add_argument("--batch-line-frames", type=_positive_int, default=15_000,
                     help="line frames the batch solver keeps before summarizing the oldest (bounded memory)")

@@ -108,6 +108,12 @@ class ServiceConfig:
     # (5x real time: clusters of frames 30-80 ms late). Mild, so that it still keeps up: at +10 it fell
     # behind in an hour-long run as fast as the service could take it (session 3).
     batch_nice: int = 5
+    # SCHED_FIFO priority of the worker thread (1-99; 0: the normal scheduler). With the normal one the worker
+    # waited in the run queue behind the other processes on a 2-core machine: per-frame update p99 1.1-1.4 ms
+    # wall for 0.6-0.7 ms of CPU; at priority 10, 0.5-0.7 ms, equal to its CPU (docs/service.md, "Scheduling").
+    # Low, so the robot's own real-time threads (controllers run at 50-90) still come first. Not permitted (an
+    # unprivileged user without an rtprio limit): the normal scheduler, and status says why.
+    worker_priority: int = 10
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     queue_size: int = 1_000_000
@@ -198,6 +204,7 @@ class EyesyncService:
         self._logs_set_aside = 0  # old logs unreadable at start (renamed *.corrupt)
         self._frame_update_s = _Recent(20_000)
         self._kernels_loaded = threading.Event()  # this process's compiled kernels (status.kernels_loaded)
+        self._scheduling = "not started"  # what the worker thread runs under (``worker_scheduling``)
         # The same folds' CPU time in this thread: what the wall time has beyond it is the machine's (the
         # worker descheduled, or waiting for the GIL), not the fold's cost.
         self._frame_update_cpu_s = _Recent(20_000)
@@ -521,6 +528,7 @@ class EyesyncService:
     # -- estimation --------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        self._scheduling = worker_scheduling(self.cfg.worker_priority)
         if self.cfg.profile is None:
             return self._loop()
         import cProfile
@@ -1001,6 +1009,7 @@ class EyesyncService:
                 "batch_solver_ready": bool(self._relin and self._relin.ready),
                 # this process's compiled kernels loaded (a thread beside the worker, ~1.3 s after a start)
                 "kernels_loaded": self._kernels_loaded.is_set(),
+                "worker_scheduling": self._scheduling,  # "SCHED_FIFO 10", "normal", or why not the one asked for
                 "batch_restarts": self._relin.restarts if self._relin else 0,
                 "children_lost": self.lost,
                 "worker_cpu_s": _thread_cpu_s(self._worker.native_id if self._worker else None),
@@ -1084,6 +1093,20 @@ class _Recent:
 
     def values(self) -> np.ndarray:
         return self._x if self._full else self._x[:self._i]
+
+
+def worker_scheduling(priority: int) -> str:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (0: leave it to the normal scheduler); returns what
+    it runs under, with the reason when the one asked for was refused (never raises)."""
+    if priority <= 0:
+        return "normal"
+    try:
+        # 0: this thread (Linux); reset on fork: a batch child restarted from here runs under the normal scheduler
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as err:
+        log.warning("worker thread left on the normal scheduler: SCHED_FIFO %d refused (%s)", priority, err)
+        return f"normal (SCHED_FIFO {priority} refused: {err})"
+    return f"SCHED_FIFO {priority}"
 
 
 def _load_kernels_and_freeze(done: threading.Event) -> None:

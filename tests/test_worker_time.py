@@ -1,8 +1,14 @@
 """The worker's time by phase (status "worker"): what the service's latency tail is made of."""
 
+import os
+import subprocess
+import sys
+import threading
 import time
 
-from eyesync.service.server import EyesyncService, ServiceConfig, WorkerTime
+import pytest
+
+from eyesync.service.server import EyesyncService, ServiceConfig, WorkerTime, worker_scheduling
 from eyesync.service.zenoh_io import ZenohOptions, free_port
 
 
@@ -32,7 +38,39 @@ def test_a_running_service_reports_its_worker_passes_and_its_batch_solver_ready(
                 and time.monotonic() < deadline:
             time.sleep(0.05)  # its imports and compiled kernels (~1.6 s), and the service's own
         ready = service.status()["batch_solver_ready"] and service.status()["kernels_loaded"]
+        scheduling = service.status()["worker_scheduling"]
+    assert scheduling == "SCHED_FIFO 10" or scheduling.startswith("normal (SCHED_FIFO 10 refused")  # the default
     assert w["passes"] > first["passes"] > 0  # the loop runs (it sleeps on its queue 1 ms at a time)
     assert 0 < sum(w["busy_s"].values()) <= wall
     assert set(w["busy_s"]) == set(WorkerTime.PHASES)
     assert ready  # its first word came (status.batch_solver_ready), and the kernels here are loaded
+
+
+def _in_a_thread(priority: int) -> tuple:
+    """``worker_scheduling(priority)`` in a new thread: what it says, the thread's policy after it, and (when it
+    took) the policy of a process that thread starts."""
+    got = []
+
+    def run():
+        said = worker_scheduling(priority)
+        got.append((said, os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK))
+        if said.startswith("SCHED_FIFO"):  # what this thread starts runs under the normal scheduler
+            got.append(subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                                      capture_output=True, text=True, check=True).stdout.strip())
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    return got[0] if len(got) == 1 else (*got[0], got[1])
+
+
+def test_the_worker_scheduling_is_what_it_says():
+    assert _in_a_thread(0) == ("normal", os.SCHED_OTHER)
+    got = _in_a_thread(10)
+    if got[0].startswith("normal (SCHED_FIFO 10 refused"):
+        assert got[1] == os.SCHED_OTHER
+        pytest.skip(f"this user may not use SCHED_FIFO: {got[0]}")
+    assert got == ("SCHED_FIFO 10", os.SCHED_FIFO, str(os.SCHED_OTHER))
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the thread's own, not the process's
+    said, policy = _in_a_thread(150)  # out of range: refused, never raised
+    assert said.startswith("normal (SCHED_FIFO 150 refused") and policy == os.SCHED_OTHER
