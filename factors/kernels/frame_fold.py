@@ -9,8 +9,8 @@ chain in one call: the same kernels, called in the same order on the same arrays
 chain's (tests/test_frame_fold.py, to 1e-10), which stays the reference and the path for what this one
 leaves to it (``NEEDS_CHAIN``). Continuing the reference past its ends stays in Python (``PAST_END``).
 
-Its cost is compile time: a kernel that calls other kernels compiles them again into itself (~10 s of CPU
-on a fresh cache, once per machine: ``cache=True``). numba's cache checks only this file: after an edit
+Its cost is compile time: a kernel that calls other kernels compiles them again into itself (~15-20 s of
+CPU on a fresh cache, once per machine: ``cache=True``; ``prepare``). numba's cache checks only this file: after an edit
 of a kernel it calls, clear ``__pycache__`` (or touch this file) before timing.
 """
 
@@ -29,11 +29,11 @@ from eyesync.factors.kernels.outliers import image_outliers
 FOLDED = 0  # the frames' blocks were added (those kept: ``kept``)
 OUTSIDE_JOINTS = 1  # an exposure time lies outside the joint states: nothing added
 NEEDS_CHAIN = 2  # nothing added: too few joint states for the exposure fit; the chain of kernels must fold these
-PAST_END = 4  # nothing added: ``min_continue`` points or more lie past an end of the reference (``p2`` returned):
-# continue it (``IncrementalLine._continue_reference``) and call again, with ``min_continue`` above the count
 NEEDS_FEET = 3  # nothing added: ``s_guess`` is not one per point (the last frame had another count) and the
 # reference is too long to scan; call again with the search start of the points ``p2`` returned
 # (``ReferenceCurve.nearest_vertex_s``, a KD-tree query)
+PAST_END = 4  # nothing added: ``min_continue`` points or more lie past an end of the reference (``p2`` returned):
+# continue it (``IncrementalLine._continue_reference``) and call again, with ``min_continue`` above the count
 _MAX_SCAN_VERTICES = 8000  # 4 m of reference: a scan of 30 points ~0.2 ms, about a KD-tree's build and query
 
 _DEGREE = 3  # the exposure fit's polynomial (factors.exposure.smooth_joints' default)
