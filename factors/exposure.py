@@ -174,21 +174,30 @@ def exposure_flange_poses(robot: Robot, stamps: np.ndarray, positions: np.ndarra
     (``factors.kernels.exposure``); ``False``: the numpy references (``Robot.dh_jacobian_batch``).
     """
     q, qdot, _, w = smooth_joints(stamps, positions, t, compiled=compiled)
-    delta = None
-    if c is not None and len(params):
-        delta = np.zeros(robot.n_params)
-        delta[list(params)] = c
     if compiled and isinstance(robot, Robot):  # a DH robot: FK and Jacobian compiled (URDF: the numpy path)
         from eyesync.factors.kernels.exposure import dh_jacobian_batch
 
-        dh, T_last, _ = dh_arrays(robot)
-        if delta is not None:
-            dh = dh + delta.reshape(-1, 4)
+        dh, T_last, _ = corrected_dh_arrays(robot, params, c)
         T, J = dh_jacobian_batch(dh, np.ascontiguousarray(q, dtype=float), robot.modified, T_last)
     else:
+        delta = None
+        if c is not None and len(params):
+            delta = np.zeros(robot.n_params)
+            delta[list(params)] = c
         T, J = robot.dh_jacobian_batch(q, delta)
     J_q = J[:, :, list(robot.offset_indices)]  # the zero-offset columns are the joint columns
     return T, np.einsum("mij,mj->mi", J_q, qdot), J[:, :, list(params)], J_q, np.sum(w * w, axis=1)
+
+
+def corrected_dh_arrays(robot: Robot, params, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``dh_arrays`` with the corrections ``c`` (len(params),) added to the DH table (a new array: the cached
+    one stays the Setup's)."""
+    dh, T_last, joint_cols = dh_arrays(robot)
+    if c is not None and len(params):
+        delta = np.zeros(robot.n_params)
+        delta[list(params)] = c
+        dh = dh + delta.reshape(-1, 4)
+    return dh, T_last, joint_cols
 
 
 _DH_ARRAYS: dict[int, tuple] = {}  # id(robot) -> (weak reference, arrays): Robot defines __eq__, so no hash

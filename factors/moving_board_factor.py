@@ -16,7 +16,7 @@ import numpy as np
 
 from eyesync.factors.board_factor import board_residual
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
+from eyesync.factors.exposure import corrected_dh_arrays, exposure_flange_poses, fit_half_window
 from eyesync.factors.kinematics import Robot, adjoint, se3_inverse
 
 
@@ -65,11 +65,7 @@ def _moving_board_compiled(uv, p_target, joints, t: float, robot: Robot, params,
 
     if robust not in ROBUST_CODES:
         raise EyesyncError(f"robust kind must be one of {tuple(ROBUST_CODES)}, got {robust!r}")
-    dh, T_last, joint_cols = dh_arrays(robot)
-    if c is not None and len(params):
-        delta = np.zeros(robot.n_params)
-        delta[list(params)] = c
-        dh = dh + delta.reshape(-1, 4)
+    dh, T_last, joint_cols = corrected_dh_arrays(robot, params, c)
     ok, e, H_X, H_bt, H_dt, H_c, H_th, H_q, w2 = kernel.moving_board(
         joints[0], joints[1], float(t), int(half_window), _DEGREE, dh, robot.modified, T_last, joint_cols,
         np.asarray(params, dtype=np.int64), X.matrix(), T_base_target.matrix(), p_target, uv,

@@ -44,7 +44,7 @@ from eyesync.factors.gaussian import (GaussianPrior, NotPositiveDefinite, covari
 from eyesync.factors.line_curve import _BSPLINE, _BSPLINE_D, ReferenceCurve
 from eyesync.service.estimate import hand_eye_covariance_flange
 from eyesync.service.graph import COEF_KEY
-from eyesync.service.line_problem import line_images_from, line_points_at
+from eyesync.service.line_problem import frame_pixels, line_images_from, line_points_at
 from eyesync.service.line_system import LineNormal, LineState, LineSystem
 from eyesync.service.line_variables import calibration_blocks, calibration_x0, curve_block
 
@@ -353,21 +353,16 @@ class IncrementalLine:
 
         The kernels are the chain's: the sums are the same to rounding (tests/test_frame_fold.py). One call
         because a fold in the live service runs on cold caches, where each layer of calls costs several times
-        what it does back to back (docs/benchmarks.md, "Per-frame update").
+        what it does back to back (docs/benchmarks.md, "Live fold alone").
         """
-        from eyesync.factors.kernels import I8, frame_fold, writable
+        from eyesync.factors.kernels import frame_fold, writable
 
         if len(dets) > _ONE_CALL_IMAGES or not frame_fold.ready():
             return None
         args = self._constant_args()
         if args is None:
             return None
-        if len(dets) == 1:
-            pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=I8)
-            t = np.array([dets[0].stamp])
-        else:
-            pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
-            counts, t = np.array([len(d.points) for d in dets], dtype=I8), np.array([d.stamp for d in dets])
+        pix, counts, t = frame_pixels(dets)
         t, js, jq, s_guess = t + self._state.dt, writable(joints[0]), writable(joints[1]), self._s_last
         min_continue = _MIN_CONTINUE
         for _ in range(3):
@@ -401,7 +396,7 @@ class IncrementalLine:
         """``fold_frames``' arguments that stay for this linearization point (None: the kernel does not apply)."""
         if self._one_call_args is not None:
             return self._one_call_args or None
-        from eyesync.factors.exposure import FIT_HALF_SPAN_S, MIN_HALF_WINDOW, dh_arrays
+        from eyesync.factors.exposure import FIT_HALF_SPAN_S, MIN_HALF_WINDOW, corrected_dh_arrays
         from eyesync.factors.kernels import I8, writable
         from eyesync.factors.kernels.line import ROBUST_CODES
         from eyesync.factors.kinematics import Robot
@@ -410,11 +405,7 @@ class IncrementalLine:
         if not (system.compiled and isinstance(system.robot, Robot) and system.robust in ROBUST_CODES):
             self._one_call_args = ()
             return None
-        dh, T_last, joint_cols = dh_arrays(system.robot)
-        if st.c is not None and len(system.params):  # the corrections, as exposure_flange_poses adds them
-            delta = np.zeros(system.robot.n_params)
-            delta[list(system.params)] = st.c
-            dh = dh + delta.reshape(-1, 4)
+        dh, T_last, joint_cols = corrected_dh_arrays(system.robot, system.params, st.c)
         theta = st.theta if st.theta is not None else a.theta
         plane = system.plane
         self._one_call_args = (

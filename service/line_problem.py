@@ -17,7 +17,7 @@ import numpy as np
 
 from eyesync.factors.camera import undistort, undistort_jacobian
 from eyesync.factors.errors import EyesyncError
-from eyesync.factors.exposure import dh_arrays, exposure_flange_poses, fit_half_window
+from eyesync.factors.exposure import corrected_dh_arrays, exposure_flange_poses, fit_half_window
 from eyesync.factors.kinematics import Robot
 from eyesync.factors.line_curve import (REFERENCE_CELL_M, PlaneFrame, ReferenceCurve, image_outliers, stray_points,
                                         order_points_along_curve)
@@ -315,6 +315,16 @@ def line_points_at(dets: list[LineDetection], system: LineSystem, X: np.ndarray,
 _DEGREE = 3  # factors.exposure.smooth_joints' default, which exposure_flange_poses uses
 
 
+def frame_pixels(dets: list[LineDetection]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frames' points as the kernels take them: pixels (P0, 2) in order, counts (M,) per frame, stamps (M,) s."""
+    from eyesync.factors.kernels import I8, writable
+
+    if len(dets) == 1:  # (a live frame: no concatenation)
+        return writable(dets[0].points), np.array([len(dets[0].points)], dtype=I8), np.array([dets[0].stamp])
+    return (np.concatenate([d.points for d in dets]).astype(float, copy=False),
+            np.array([len(d.points) for d in dets], dtype=I8), np.array([d.stamp for d in dets]))
+
+
 def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, joints, X: np.ndarray, dt: float,
                           theta: np.ndarray, skew: float, plane: PlaneFrame, outlier_px: float,
                           half_window: int) -> LinePoints:
@@ -322,13 +332,7 @@ def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, jo
     its Jacobian, and ``factors.kernels.fold.frame_points`` (the numpy around them was ~0.2 ms a frame)."""
     from eyesync.factors.kernels import I8, exposure, fold as kernel, outliers, writable
 
-    if len(dets) == 1:
-        pix, counts = writable(dets[0].points), np.array([len(dets[0].points)], dtype=I8)
-        stamps = np.array([dets[0].stamp])
-    else:
-        pix = np.concatenate([d.points for d in dets]).astype(float, copy=False)
-        counts = np.array([len(d.points) for d in dets], dtype=I8)
-        stamps = np.array([d.stamp for d in dets])
+    pix, counts, stamps = frame_pixels(dets)
     # Gross outliers first (image_outliers' defaults: a robust cubic, 6 iterations, 2 px Cauchy scale)
     starts = np.concatenate([[0], np.cumsum(counts[:-1])]) if len(dets) > 1 else np.zeros(1, dtype=I8)
     bad = outliers.image_outliers(pix[:, 0].copy(), pix[:, 1].copy(), starts, counts, float(outlier_px), 3, 6, 2.0)
@@ -339,11 +343,7 @@ def _line_points_compiled(dets: list[LineDetection], robot: Robot, params, c, jo
     if not inside:
         raise EyesyncError("an exposure time lies outside the joint states received")
     q, qdot, _, w = exposure.smooth_fit(js, jq, t, first, n, _DEGREE, half_window)
-    dh, T_last, joint_cols = dh_arrays(robot)
-    if c is not None and len(params):  # the corrections, as exposure_flange_poses adds them
-        delta = np.zeros(robot.n_params)
-        delta[list(params)] = c
-        dh = dh + delta.reshape(-1, 4)
+    dh, T_last, joint_cols = corrected_dh_arrays(robot, params, c)
     T, J = exposure.dh_jacobian_batch(dh, q, robot.modified, T_last)
     image, rays, p, R, cc, depth, V, J_c, J_q, w2 = kernel.frame_points(
         pix, counts, bad, writable(theta), float(skew), T, J, qdot, w, joint_cols, np.array(params, dtype=I8),

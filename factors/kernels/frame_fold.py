@@ -255,8 +255,16 @@ def prepare() -> float:
 
 
 def ready() -> bool:
-    """Whether ``fold_frames`` is compiled (or loaded) in this process for the live fold's signature."""
-    return _signature() in fold_frames.overloads
+    """Whether ``fold_frames`` is compiled (or loaded) in this process for the live fold's signature (asked
+    at every fold: once true, remembered, not looked up again)."""
+    if not _READY:
+        _READY.append(_signature() in fold_frames.overloads)
+        if not _READY[0]:
+            _READY.clear()
+    return bool(_READY)
+
+
+_READY: list = []
 
 
 _SIGNATURE: list = []
