@@ -8,12 +8,17 @@ die (``alive``; a recv raises EOFError) and decides what to do (``service.server
 
 Sends go through a thread of their own: a child busy for a while (a batch solve: seconds) reads
 nothing, the socket fills, and a send from the service's worker would block it; the worker must stay
-free to read what the child answers (a blocked send on each side was a deadlock).
+free to read what the child answers (a blocked send on each side was a deadlock). Answers are read by a
+thread of their own too: a batch answer is a few hundred kB, more than the socket holds, so a ``recv`` on
+the worker waited until the child (niced, on a loaded machine) had written all of it (worker passes over
+5 ms at 5x real time with a core busy); ``poll`` now sees an answer only once it is whole, and ``recv``
+only unpickles it.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import queue
 import socket
 import subprocess
@@ -22,6 +27,14 @@ import threading
 from multiprocessing.connection import Connection
 
 _STOP = object()
+_NOTHING = object()
+
+
+class _Closed:
+    """What the reader thread leaves when the pair is closed or broken: every later ``recv`` raises ``error``."""
+
+    def __init__(self, error: Exception):
+        self.error = error
 
 
 class ChildProcess:
@@ -40,6 +53,19 @@ class ChildProcess:
         self._pending = 0  # bytes queued and not yet written to the socket (pre-pickled items only)
         self._sender = threading.Thread(target=self._send_loop, name=f"eyesync-{name}-feed", daemon=True)
         self._sender.start()
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # whole answers (bytes), then a _Closed
+        self._next = _NOTHING  # the answer ``poll`` took from the inbox and ``recv`` has not returned yet
+        self._reader = threading.Thread(target=self._recv_loop, name=f"eyesync-{name}-answers", daemon=True)
+        self._reader.start()
+
+    def _recv_loop(self) -> None:
+        while True:
+            try:
+                data = self.conn.recv_bytes()
+            except (EOFError, OSError) as err:
+                self._inbox.put(_Closed(err if isinstance(err, EOFError) else EOFError(str(err))))
+                return
+            self._inbox.put(data)
 
     def _send_loop(self) -> None:
         while True:
@@ -77,11 +103,25 @@ class ChildProcess:
     def returncode(self) -> int | None:
         return self._proc.returncode
 
-    def poll(self, timeout: float = 0.0) -> bool:
-        return self.conn.poll(timeout)
+    def poll(self, timeout: float | None = 0.0) -> bool:
+        """Whether a whole answer (or the end of the pair) is there to ``recv``, waiting up to ``timeout`` s
+        (``None``: until one is)."""
+        if self._next is _NOTHING:
+            try:
+                self._next = (self._inbox.get(timeout=timeout) if timeout is None or timeout > 0
+                              else self._inbox.get_nowait())
+            except queue.Empty:
+                return False
+        return True
 
     def recv(self):
-        return self.conn.recv()
+        """The next answer, unpickled (blocks until one is whole); ``EOFError`` once the pair is closed."""
+        self.poll(None)
+        item = self._next
+        if isinstance(item, _Closed):  # kept: the pair stays closed
+            raise item.error
+        self._next = _NOTHING
+        return pickle.loads(item)
 
     @property
     def pid(self) -> int | None:
@@ -93,6 +133,11 @@ class ChildProcess:
             self._outbox.put(last_message)
         self._outbox.put(_STOP)
         self._sender.join(timeout=timeout)
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)  # wakes the reader (closing a descriptor would not)
+        except OSError:
+            pass
+        self._reader.join(timeout=timeout)
         self.conn.close()
         self._sock.close()
         try:

@@ -98,7 +98,7 @@ def joints_after(step: float) -> int:
     return half_window_for_step(step) + 1
 
 
-REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (16 take ~5 ms)
+REFOLD_CHUNK = 12  # frames per fold when many are folded again at a new anchor (one kernel call: 1.2-2.3 ms)
 # Further passes (``IncrementalLine.relinearization_due``): the frames they fold again, since the anchor, at most
 # this many times the frames there are; due from this fraction of the divergence threshold on. The linearization
 # error grows with the step squared: steps of 2.7-2.8 of the estimate's own sigmas left it 3.0-3.5 of the batch's

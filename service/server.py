@@ -56,6 +56,7 @@ from eyesync.service.messages import (JointState, LineDetection, MessageError, R
 from eyesync.service.planning import next_views_advice
 from eyesync.service.plausibility import RobotClock, accept_joint_batch, check_setup
 from eyesync.service.relinearizer import Relinearizer, Solved, freeze_heap, trim_heap
+from eyesync.service.scheduling import ZenohThreads, worker_scheduling
 from eyesync.service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key, open_session
 
 log = logging.getLogger(__name__)
@@ -64,10 +65,10 @@ log = logging.getLogger(__name__)
 # until _COALESCE_FRAMES are ready or the first has been ready for _COALESCE_S.
 _COALESCE_FRAMES = 2
 _COALESCE_S = 0.004
-_MAX_FOLD_FRAMES = 16  # a fold of 16 frames takes ~5 ms: the most at once when catching up
+_MAX_FOLD_FRAMES = 16  # the most frames a fold takes at once when catching up (one kernel call: ~2-3 ms)
 # A batch answer's refold of the frames the solver process had not seen: REFOLD_CHUNK frames per fold,
-# for about _ADOPT_BUDGET_S per worker pass.
-_ADOPT_BUDGET_S = 0.004
+# for at most _ADOPT_BUDGET_S per worker pass (a frame that arrives meanwhile waits for it).
+_ADOPT_BUDGET_S = 0.003
 # What the live path imports where it is used (so a board log's `eyesync solve` goes without): imported at the
 # start, not inside the first publish (scipy.spatial.transform for the Foxglove frame: a 0.1-0.18 s publish)
 # or the first frame that starts a reference (the KD-tree).
@@ -111,8 +112,9 @@ class ServiceConfig:
     # SCHED_FIFO priority of the worker thread (1-99; 0: the normal scheduler). With the normal one the worker
     # waited in the run queue behind the other processes on a 2-core machine: per-frame update p99 1.1-1.4 ms
     # wall for 0.6-0.7 ms of CPU; at priority 10, 0.5-0.7 ms, equal to its CPU (docs/service.md, "Scheduling").
-    # Low, so the robot's own real-time threads (controllers run at 50-90) still come first. Not permitted (an
-    # unprivileged user without an rtprio limit): the normal scheduler, and status says why.
+    # Low, so the robot's own real-time threads (controllers run at 50-90) still come first. Zenoh's I/O threads
+    # one step below (``service.scheduling``). Not permitted (an unprivileged user without an rtprio limit): the
+    # normal scheduler, and status says why.
     worker_priority: int = 10
     setup: dict | None = None  # a Setup from the config file, used if none arrives on the wire
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -205,6 +207,8 @@ class EyesyncService:
         self._frame_update_s = _Recent(20_000)
         self._kernels_loaded = threading.Event()  # this process's compiled kernels (status.kernels_loaded)
         self._scheduling = "not started"  # what the worker thread runs under (``worker_scheduling``)
+        # Zenoh's runtime threads one step below the worker (swept again each second: new links start their own)
+        self._zenoh_threads = ZenohThreads(max(self.cfg.worker_priority - 1, 1) if self.cfg.worker_priority > 0 else 0)
         # The same folds' CPU time in this thread: what the wall time has beyond it is the machine's (the
         # worker descheduled, or waiting for the GIL), not the fold's cost.
         self._frame_update_cpu_s = _Recent(20_000)
@@ -529,6 +533,7 @@ class EyesyncService:
 
     def _run(self) -> None:
         self._scheduling = worker_scheduling(self.cfg.worker_priority)
+        self._zenoh_threads.sweep()
         if self.cfg.profile is None:
             return self._loop()
         import cProfile
@@ -540,7 +545,7 @@ class EyesyncService:
             prof.dump_stats(str(self.cfg.profile))
 
     def _loop(self) -> None:
-        last_publish = last_poll = last_adopt = last_forward = last_trim = 0.0
+        last_publish = last_poll = last_adopt = last_forward = last_trim = last_sweep = 0.0
         clock, work = time.perf_counter, self._worker_time
         while True:
             stopping = self._stop.is_set()
@@ -570,6 +575,9 @@ class EyesyncService:
                 if now - last_trim >= _TRIM_PERIOD:
                     trim_heap()
                     last_trim = now
+                if now - last_sweep >= 1.0:  # Zenoh threads of links come up since (~30 us a sweep)
+                    self._zenoh_threads.sweep()
+                    last_sweep = now
                 if now - last_poll >= 0.05:
                     got, last_poll = self._relin.poll(), now
                     if got is not None:
@@ -874,16 +882,22 @@ class EyesyncService:
         self._continue_adoption(np.inf if final else _ADOPT_BUDGET_S)
 
     def _continue_adoption(self, budget_s: float) -> None:
-        """Refold frames into the batch answer being taken for about ``budget_s``, or until a waiting frame's
-        joint states are due (``_idle_timeout``: new frames before old ones; at least one chunk a pass); switch
-        to it when done."""
+        """Refold frames into the batch answer being taken for at most ``budget_s``, or until a waiting frame's
+        joint states are due (``_idle_timeout``: new frames before old ones); switch to it when done. At least
+        one chunk a pass; another only when it should end within the budget, judged by the last one's time (a
+        chunk of 12 takes 1.2-2.3 ms: checked after each, a 4-ms budget ran to 6 ms, and the frames that came
+        meanwhile waited for it)."""
         a = self._ledger.adoption
         if a is None:
             return
         if np.isfinite(budget_s):
             budget_s = min(budget_s, self._idle_timeout())
         taking, t0 = a.payload, time.perf_counter()
+        chunk_s = 0.0  # the last chunk's time: a chunk that would end past the budget waits for the next pass
         while a.redo and taking.live is not None:
+            t_chunk = time.perf_counter()
+            if chunk_s and t_chunk - t0 + chunk_s > budget_s:
+                break
             chunk = self._ledger.next_refold(REFOLD_CHUNK)
             try:
                 fold = self._fold(chunk, taking.live)
@@ -891,8 +905,7 @@ class EyesyncService:
             except EyesyncError as err:
                 with self._lock:
                     self._last_error = f"live update: {err}"
-            if time.perf_counter() - t0 >= budget_s:
-                break
+            chunk_s = time.perf_counter() - t_chunk
         taking.work_s += time.perf_counter() - t0
         if a.redo and taking.live is not None:
             return
@@ -1010,6 +1023,7 @@ class EyesyncService:
                 # this process's compiled kernels loaded (a thread beside the worker, ~1.3 s after a start)
                 "kernels_loaded": self._kernels_loaded.is_set(),
                 "worker_scheduling": self._scheduling,  # "SCHED_FIFO 10", "normal", or why not the one asked for
+                "zenoh_scheduling": self._zenoh_threads.describe(),  # "SCHED_FIFO 9 (rx-0, ...)", "normal", or why not
                 "batch_restarts": self._relin.restarts if self._relin else 0,
                 "children_lost": self.lost,
                 "worker_cpu_s": _thread_cpu_s(self._worker.native_id if self._worker else None),
@@ -1093,20 +1107,6 @@ class _Recent:
 
     def values(self) -> np.ndarray:
         return self._x if self._full else self._x[:self._i]
-
-
-def worker_scheduling(priority: int) -> str:
-    """Put the calling thread under SCHED_FIFO at ``priority`` (0: leave it to the normal scheduler); returns what
-    it runs under, with the reason when the one asked for was refused (never raises)."""
-    if priority <= 0:
-        return "normal"
-    try:
-        # 0: this thread (Linux); reset on fork: a batch child restarted from here runs under the normal scheduler
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-    except (OSError, AttributeError, ValueError) as err:
-        log.warning("worker thread left on the normal scheduler: SCHED_FIFO %d refused (%s)", priority, err)
-        return f"normal (SCHED_FIFO {priority} refused: {err})"
-    return f"SCHED_FIFO {priority}"
 
 
 def _load_kernels_and_freeze(done: threading.Event) -> None:

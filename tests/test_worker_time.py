@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from eyesync.service.server import EyesyncService, ServiceConfig, WorkerTime, worker_scheduling
+from eyesync.service.scheduling import ZENOH_THREAD, ZenohThreads, worker_scheduling
+from eyesync.service.server import EyesyncService, ServiceConfig, WorkerTime
 from eyesync.service.zenoh_io import ZenohOptions, free_port
 
 
@@ -39,7 +40,11 @@ def test_a_running_service_reports_its_worker_passes_and_its_batch_solver_ready(
             time.sleep(0.05)  # its imports and compiled kernels (~1.6 s), and the service's own
         ready = service.status()["batch_solver_ready"] and service.status()["kernels_loaded"]
         scheduling = service.status()["worker_scheduling"]
+        zenoh_scheduling = service.status()["zenoh_scheduling"]
     assert scheduling == "SCHED_FIFO 10" or scheduling.startswith("normal (SCHED_FIFO 10 refused")  # the default
+    # Zenoh's threads one step below the worker (a peer listening has its acceptor and network threads)
+    assert zenoh_scheduling.startswith("SCHED_FIFO 9 (") and "none found" not in zenoh_scheduling \
+        or zenoh_scheduling.startswith("normal (SCHED_FIFO 9 refused")
     assert w["passes"] > first["passes"] > 0  # the loop runs (it sleeps on its queue 1 ms at a time)
     assert 0 < sum(w["busy_s"].values()) <= wall
     assert set(w["busy_s"]) == set(WorkerTime.PHASES)
@@ -74,3 +79,63 @@ def test_the_worker_scheduling_is_what_it_says():
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the thread's own, not the process's
     said, policy = _in_a_thread(150)  # out of range: refused, never raised
     assert said.startswith("normal (SCHED_FIFO 150 refused") and policy == os.SCHED_OTHER
+
+
+def _zenoh_tids() -> dict[int, str]:
+    tasks = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            name = open(f"/proc/self/task/{tid}/comm").read().strip()
+        except OSError:
+            continue
+        if ZENOH_THREAD.fullmatch(name):
+            tasks[int(tid)] = name
+    return tasks
+
+
+def test_zenohs_threads_of_this_process_are_put_under_sched_fifo_and_new_ones_found_by_the_next_sweep():
+    import zenoh
+
+    from eyesync.service.zenoh_io import open_session
+
+    assert ZenohThreads(0).sweep() == 0 and ZenohThreads(0).describe() == "normal"
+    port = free_port()
+    with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"])) as a:
+        threads = ZenohThreads(9)
+        first = threads.sweep()
+        if threads.refused is not None:
+            pytest.skip(f"this user may not use SCHED_FIFO: {threads.refused}")
+        threads.sweep()  # any started meanwhile
+        zenoh_tids = _zenoh_tids()
+        assert first > 0 and len(threads.raised) == len(zenoh_tids)  # every Zenoh thread there, and nothing else
+        try:
+            for tid in zenoh_tids:
+                assert os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+                assert os.sched_getparam(tid).sched_priority == 9
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this (Python) thread untouched
+            assert threads.sweep() == 0 or len(_zenoh_tids()) > len(zenoh_tids)  # seen: not raised twice
+            # a link to a second session starts the receive/transmit threads: the next sweep takes them
+            cfg = zenoh.Config()
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+            cfg.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+            b = zenoh.open(cfg)
+            try:
+                got = []
+                a.declare_subscriber("zt/x", lambda s: got.append(1))
+                deadline = time.monotonic() + 5
+                while not got and time.monotonic() < deadline:
+                    b.put("zt/x", b"1")
+                    time.sleep(0.05)
+                threads.sweep()
+                now = _zenoh_tids()
+                assert all(os.sched_getscheduler(t) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO for t in now)
+                assert threads.describe().startswith("SCHED_FIFO 9 (")
+                assert set(threads.raised) == set(now.values()) | set(zenoh_tids.values())
+            finally:
+                b.close()
+        finally:  # the rest of the suite on the normal scheduler, as it started
+            for tid in _zenoh_tids():
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
