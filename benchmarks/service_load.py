@@ -49,7 +49,8 @@ published are not yet received (in Zenoh's channel or the service's queue), more
 than ``--max-batch-backlog`` wait for its batch solver, or its ``status`` does not answer (congestion control
 BLOCK: nothing may be lost); RSS is sampled against the simulated time
 published, and its growth is also given from the end of a warm-up (5 simulated
-minutes of the hour). Opt-in: it can take long.
+minutes of the hour, or until the batch solver's line-frame window is full, the
+first Estimate with frames summarized, if that is later). Opt-in: it can take long.
 
     python benchmarks/service_load.py                       # 1x and 5x, 60 s of simulated data
     python benchmarks/service_load.py --speeds 1 --duration 120
@@ -553,6 +554,14 @@ def memory_figures(samples: list[tuple], t_from: float, t_published: float, t_to
             "sim_seconds_covered": float(np.ptp(sim_h) * 3600.0) if len(pub) else 0.0, "n_samples": len(win)}
 
 
+def _sim_at(samples: list[tuple], t_wall: float | None) -> float | None:
+    """Simulated seconds published at wall time ``t_wall`` (the samples' own mapping), None when none."""
+    if t_wall is None or not samples:
+        return None
+    wall = np.array([s[0] for s in samples])
+    return float(np.interp(t_wall, wall, [s[1] for s in samples]))
+
+
 def cpu_pct(samples, t_from: float, t_to: float, col: int = 3) -> float | None:
     """CPU seconds (sample column ``col``) per wall second over [t_from, t_to], in % of one core."""
     win = [s for s in samples if t_from <= s[0] <= t_to]
@@ -597,21 +606,25 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
              loop_start: float | None = None, max_queue: int = 0) -> dict:
     """One fresh service, one publisher at ``speed`` (0: as fast as the service keeps up); the figures."""
     # Memory growth is also given from the end of a warm-up (the first solves allocate once): 5 simulated
-    # minutes of an hour, a quarter of a shorter run.
+    # minutes of an hour, a quarter of a shorter run, or longer, until the batch window is full (below).
     duration = sim_seconds or 0.0
     warmup_sim_s = min(300.0, 0.25 * duration)
     workdir.mkdir(parents=True, exist_ok=True)
     service = Service(args.robot, args.prefix, workdir, args.min_period, args.service_arg or [], args.service_repo)
     alive_key, status_key = (key(args.prefix, args.robot, t) for t in ("alive", "status"))
     estimates: list[tuple[float, int]] = []
+    first_summary: list[float | None] = [None]  # wall time of the first Estimate with line frames summarized
 
     def on_estimate(sample) -> None:
         t = time.time()
         try:
-            n = int(json.loads(sample.payload.to_bytes())["stats"]["line_detections"])
+            stats = json.loads(sample.payload.to_bytes())["stats"]
+            n = int(stats["line_detections"])
         except (ValueError, KeyError, TypeError):
             return
         estimates.append((t, n))
+        if first_summary[0] is None and stats.get("line_frames_summarized"):
+            first_summary[0] = t  # the batch window full: its oldest frames summarized (bounded from here on)
 
     publisher = sampler = None
     # --busy: processes that keep cores busy (a machine doing other work), from before the publisher to the end
@@ -669,6 +682,12 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
     lat = lat[~np.isnan(lat)]
     samples = sampler.samples
     t0 = pub["t_start"]
+    # The warm-up lasts until the state the service bounds by design is full: the batch solver's line-frame
+    # window (--batch-line-frames), full when an Estimate first has frames summarized. Growth before that is
+    # the window filling (~410 simulated s into the hour run of session 14), not a leak.
+    first_summary_sim = _sim_at(samples, first_summary[0])
+    if sim_seconds and first_summary_sim is not None:
+        warmup_sim_s = max(warmup_sim_s, first_summary_sim)
     status = status or {}
     received = status.get("received", {})
     # Not received = dropped on the way, or still in the service's queue (if it did not catch up).
@@ -708,6 +727,7 @@ def run_once(args, log_path: Path, speed: float, workdir: Path, sim_seconds: flo
         # Zenoh's delivery, the callbacks and the sender to the batch child.
         "cpu_pct_worker_thread_until_drained": (100.0 * status["worker_cpu_s"] / (t_drained - t0)
                                                 if status.get("worker_cpu_s") is not None else None),
+        "first_summary_sim_s": first_summary_sim,
         "memory": memory_figures(samples, t0, t_published, t_drained, warmup_sim_s=warmup_sim_s),
         "memory_with_children": memory_figures(samples, t0, t_published, t_drained, col=4, warmup_sim_s=warmup_sim_s),
         # (wall s since the first put, simulated s published, RSS MB, RSS MB with children)
