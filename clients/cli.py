@@ -368,7 +368,8 @@ def _cmd_detect(args) -> int:
     spec, size = target_from_setup(setup)
     detector = TargetDetector(spec, min_corners=args.min_corners,
                               max_edge_width_px=MAX_EDGE_WIDTH_PX if args.max_blur is None else args.max_blur)
-    frames = open_source(args.source, stamps=args.stamps, period=args.period, max_frames=args.max_frames)
+    frames = open_source(args.source, stamps=args.stamps, period=args.period, max_frames=args.max_frames,
+                         topic=args.topic)
     sinks = []
     try:
         if args.out:
@@ -377,7 +378,8 @@ def _cmd_detect(args) -> int:
             sinks.append(JsonLinesSink(sys.stdout))
         if args.publish:  # by default, to the local service's endpoint (as query)
             sinks.append(ZenohSink(args.publish, _zenoh_options(args), args.prefix, wait=args.wait))
-        summary = run_detect(frames, detector, sinks, image_size=size, report=None if args.quiet else sys.stderr)
+        summary = run_detect(frames, detector, sinks, image_size=size, report=None if args.quiet else sys.stderr,
+                             lines=args.lines)
     finally:
         for sink in sinks:
             sink.close()
@@ -679,8 +681,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     dt = sub.add_parser("detect", help="find the Setup's calibration target in images: camera/target messages "
-                                       "to an MCAP log, JSON lines or Zenoh (docs/detect.md)")
-    dt.add_argument("source", help="a folder of images (sorted by name), a video file, or a camera index (0, 1, ...)")
+                                       "(and with --lines camera/line) to an MCAP log, JSON lines or Zenoh "
+                                       "(docs/detect.md)")
+    dt.add_argument("source", help="a folder of images (sorted by name), a video file, a camera index (0, 1, ...), "
+                                   "or a ROS 2 bag (its image topic: --topic)")
     dt.add_argument("--setup", help="JSON file with a Setup (or {\"setup\": ...}): its target, and its camera's "
                                     "width and height that every image must have")
     dt.add_argument("--target", help="the target as JSON text or a JSON file, e.g. '{\"type\": \"charuco\", "
@@ -688,6 +692,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(replaces the Setup's)")
     dt.add_argument("--out", help="MCAP log to write (camera/target messages)")
     dt.add_argument("--json", action="store_true", help="JSON lines on stdout (the default without --out/--publish)")
+    dt.add_argument("--lines", action="store_true",
+                    help="an image with no part of the board is a line image: the dark line's centre on 30 rows, "
+                         "a camera/line message (as a bag's line images in eyesync solve)")
+    dt.add_argument("--topic", help="bag only: the sensor_msgs/Image or CompressedImage topic (default "
+                                    "/camera/color/image_raw, or that name with /compressed)")
     dt.add_argument("--stamps", help="folder only: CSV of filename,stamp (s)")
     dt.add_argument("--period", type=float, default=1.0, help="folder without --stamps: image i at i * PERIOD s")
     dt.add_argument("--max-frames", type=int, default=None, help="stop after this many images")
@@ -696,7 +705,8 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--max-blur", type=float, default=None, metavar="PX",
                     help="largest median edge width at the points (px) before an image counts as blurred "
                          "(default 5: a sharp edge measures 2)")
-    dt.add_argument("--publish", metavar="ROBOT", help="also put each detection on <prefix>/ROBOT/camera/target")
+    dt.add_argument("--publish", metavar="ROBOT", help="also put each detection on <prefix>/ROBOT/camera/target "
+                                                       "(a line's on .../camera/line)")
     dt.add_argument("--prefix", default="eyesync", help="key prefix for --publish")
     dt.add_argument("--zenoh-config", metavar="FILE", help="Zenoh configuration file for --publish (as serve's)")
     dt.add_argument("--mode", choices=["peer", "client"], default=None, help="zenoh mode for --publish")

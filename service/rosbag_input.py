@@ -14,7 +14,7 @@ when the bag does not say). Each message type becomes what the estimator reads:
 - an image in which no part of the board is found (``no_board``), when the Setup has a
   ``line_plane``: a line image -> ``camera/line``, the dark line's centre on
   ``BagOptions.line_rows`` rows (:func:`clients.vision.lines.detect_line`), the rows
-  whose point is off the image's one line left out (:func:`one_line`); with fewer than
+  whose point is off the image's one line left out (:func:`clients.vision.lines.one_line`); with fewer than
   two points (neither board nor line) it stays skipped as ``no_board``. An image
   showing part of the board (``partial_board``) is never read as a line image;
 - ``sensor_msgs/msg/CameraInfo`` -> the Setup's ``camera`` where the Setup has none;
@@ -101,46 +101,6 @@ class BagOptions:
     tf_sigma: dict = field(default_factory=lambda: dict(DEFAULT_TF_SIGMA))
     min_corners: int | None = None
     line_rows: int = 30
-
-
-MIN_LINE_POINTS = 2
-"""Fewest line points of a ``camera/line`` message from a line image (the contract's least)."""
-
-
-def line_image_rows(height: int, n_rows: int) -> np.ndarray:
-    """Rows (int, shape (n_rows,)) the line detector samples in an image ``height`` px high (:class:`BagOptions`)."""
-    if n_rows == 1:
-        return np.array([round(0.5 * (height - 1))])
-    return np.round(20.0 + np.arange(n_rows) * (height - 40.0) / (n_rows - 1)).astype(int)
-
-
-LINE_TOLERANCE_PX = 4.0
-"""How far a row's line point may lie from the image's line (:func:`one_line`), px."""
-
-
-def one_line(points_uv: np.ndarray, tolerance_px: float = LINE_TOLERANCE_PX) -> np.ndarray:
-    """The points (M, 2) of ``points_uv`` (N, 2) px that lie on one line ``u(v)``: the others are not the line.
-
-    The row-wise detector takes each row's darkest run; where something else dark is in the image
-    (a calibration board beside the cable), some rows find that instead. The line is the straight
-    ``u = a + b v`` through two of the points that most points lie within ``tolerance_px`` of, then a
-    parabola ``u(v)`` fitted to those; the points within ``tolerance_px`` of it are kept, in their order.
-    """
-    uv = np.asarray(points_uv, dtype=float).reshape(-1, 2)
-    if len(uv) < 3:
-        return uv
-    i, j = np.triu_indices(len(uv), k=1)
-    dv = uv[j, 1] - uv[i, 1]
-    ok = dv != 0.0  # one point per row: always so for the detector's output
-    i, j = i[ok], j[ok]
-    b = (uv[j, 0] - uv[i, 0]) / dv[ok]
-    a = uv[i, 0] - b * uv[i, 1]
-    near = np.abs(a[:, None] + b[:, None] * uv[None, :, 1] - uv[None, :, 0]) <= tolerance_px  # (pairs, N)
-    best = near[np.argmax(near.sum(axis=1))]
-    if best.sum() >= 3:
-        c = np.polyfit(uv[best, 1], uv[best, 0], 2 if best.sum() >= 4 else 1)
-        best = np.abs(np.polyval(c, uv[:, 1]) - uv[:, 0]) <= tolerance_px
-    return uv[best]
 
 
 # ----------------------------------------------------------------------------
@@ -447,15 +407,30 @@ class RosbagInput:
         # Humble's store for a Humble bag; Jazzy's otherwise (these types hash alike in both).
         return ros2_msgs.typestore("humble" if (reader.ros_distro or "").lower().startswith("humble") else "jazzy")
 
-    def _connections(self, reader) -> dict[str, list]:
-        """The connections of each role, checked for their types."""
-        o = self.options
+    def _image_topic(self, by_topic: dict[str, list]) -> str:
+        """The image topic read: ``options.image``, or ``<image>/compressed`` when only that one is there."""
+        image_topic = self.options.image
+        if image_topic not in by_topic and f"{image_topic}/compressed" in by_topic:
+            image_topic = f"{image_topic}/compressed"
+        return image_topic
+
+    def _no_image_topic(self, by_topic: dict[str, list]) -> BagError:
+        images = sorted(t for t, cs in by_topic.items() if any(c.msgtype in (IMAGE, COMPRESSED_IMAGE) for c in cs))
+        return BagError(f"{self.path}: no topic {self.options.image} in the bag (its image topics: "
+                        f"{', '.join(images) or 'none'}; --image names another)")
+
+    @staticmethod
+    def _by_topic(reader) -> dict[str, list]:
         by_topic: dict[str, list] = {}
         for c in reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
-        image_topic = o.image
-        if image_topic not in by_topic and f"{image_topic}/compressed" in by_topic:
-            image_topic = f"{image_topic}/compressed"
+        return by_topic
+
+    def _connections(self, reader) -> dict[str, list]:
+        """The connections of each role, checked for their types."""
+        o = self.options
+        by_topic = self._by_topic(reader)
+        image_topic = self._image_topic(by_topic)
         roles = {"joint_states": (o.joint_states, (JOINT_STATE,)), "image": (image_topic, (IMAGE, COMPRESSED_IMAGE)),
                  "camera_info": (o.camera_info, (CAMERA_INFO,)), "tf": (o.tf, (TF_MESSAGE,)),
                  "tf_static": (o.tf_static, (TF_MESSAGE,)), "robot_description": (o.robot_description, (STRING,))}
@@ -468,9 +443,7 @@ class RosbagInput:
                                f"{' or '.join(types)} (--{role.replace('_', '-')} names another topic)")
             found[role] = conns
         if not found["image"]:
-            images = sorted(t for t, cs in by_topic.items() if any(c.msgtype in (IMAGE, COMPRESSED_IMAGE) for c in cs))
-            raise BagError(f"{self.path}: no topic {o.image} in the bag (its image topics: "
-                           f"{', '.join(images) or 'none'}; --image names another)")
+            raise self._no_image_topic(by_topic)
         if not found["joint_states"] and not (found["tf"] or found["tf_static"]):
             raise BagError(f"{self.path}: neither joint states on {o.joint_states} nor tf on {o.tf} "
                            f"(--joint-states, --tf name other topics)")
@@ -605,6 +578,39 @@ class RosbagInput:
         if chain is not None and not self.counts["flange_pose"]:
             self._note(f"tf never connected {chain.base} -> {chain.flange}: no flange pose")
 
+    def image_frames(self) -> Iterator:
+        """The images of the image topic alone, in the bag's order, as ``clients.vision.sources.Frame``\\ s
+        (``eyesync detect BAG``): named ``frame_<index>``, stamped with their header stamps; one whose
+        stamp or pixels cannot be used comes with its ``problem`` instead (counted by the caller)."""
+        from eyesync.clients.vision.sources import Frame
+
+        reader = self._open()
+        try:
+            by_topic = self._by_topic(reader)
+            conns = [c for c in by_topic.get(self._image_topic(by_topic), [])]
+            wrong = sorted({c.msgtype for c in conns if c.msgtype not in (IMAGE, COMPRESSED_IMAGE)})
+            if wrong:
+                raise BagError(f"{self.path}: topic {conns[0].topic} carries {', '.join(wrong)}, expected "
+                               f"{IMAGE} or {COMPRESSED_IMAGE}")
+            if not conns:
+                raise self._no_image_topic(by_topic)
+            typestore = self._typestore(reader)
+            for i, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
+                name = f"frame_{i:06d}"
+                msg = self._decode(typestore, raw, conn)
+                if msg is None:
+                    yield Frame(name, None, problem=("bad_cdr", f"{conn.msgtype} does not decode"))
+                    continue
+                try:
+                    stamp = ros2_msgs.stamp_seconds(msg.header.stamp)
+                    image = ros2_msgs.image_pixels(msg, conn.msgtype)
+                except ros2_msgs.Skip as skip:
+                    yield Frame(name, None, problem=(skip.reason, skip.detail))
+                    continue
+                yield Frame(name, stamp, image)
+        finally:
+            reader.close()
+
     def _joint_state(self, msg, seq: int, topic: str) -> dict | None:
         """The contract's JointState, names kept (the estimator matches them to the robot's joints)."""
         try:
@@ -649,6 +655,8 @@ class RosbagInput:
     def _detection(self, msg, conn, seq: Counter, detector, size, Rejected,
                    lines: bool) -> tuple[str, dict | None]:
         """``("camera/target", TargetDetection)``, ``("camera/line", LineDetection)``, or ``(topic, None)``."""
+        from eyesync.clients.vision.lines import may_hold_board
+
         image = problem = None
         try:
             stamp = ros2_msgs.stamp_seconds(msg.header.stamp)
@@ -659,8 +667,7 @@ class RosbagInput:
             h, w = image.shape[:2]
             if size is not None and (w, h) != tuple(size):
                 problem = ("wrong_size", f"{w} x {h} px, the Setup's camera is {size[0]} x {size[1]}")
-        if problem is None and lines and detector.spec.type == "chessboard" and not _may_hold_chessboard(
-                image, detector.spec.grid_size):
+        if problem is None and lines and not may_hold_board(image, detector.spec):
             problem = ("no_board", "OpenCV's quick chessboard test failed")
         elif problem is None:
             try:
@@ -678,29 +685,15 @@ class RosbagInput:
 
     def _line(self, image: np.ndarray, stamp: float, seq: int, topic: str) -> dict | None:
         """The LineDetection of a line image (an image without the board), or None (counted ``no_board``)."""
-        from eyesync.clients.vision.lines import detect_line
+        from eyesync.clients.vision.lines import line_message
 
-        points = one_line(detect_line(image, line_image_rows(image.shape[0], self.options.line_rows)))
-        if len(points) < MIN_LINE_POINTS:
+        message = line_message(image, stamp, seq, self.options.line_rows)
+        if message is None:
             self.images.skipped["no_board"] += 1  # neither the board nor a line
-            log.info("%s: image %d skipped: no_board, and %d line points", topic, self.images.images, len(points))
+            log.info("%s: image %d skipped: no_board, and too few line points", topic, self.images.images)
             return None
         self.images.found += 1  # an image that gave a detection, a line's
-        return {"stamp": stamp, "seq": seq, "points": points.tolist()}
-
-
-def _may_hold_chessboard(image: np.ndarray, grid_size: tuple[int, int]) -> bool:
-    """OpenCV's quick test for a chessboard of ``grid_size`` inner corners (``CALIB_CB_FAST_CHECK``'s), ~2 ms.
-
-    Where line images are expected, it keeps the full search (~0.15 s on an image without a board:
-    ``findChessboardCornersSB``, then the classic search and the partial-board test) to the images
-    that may hold the board.
-    """
-    import cv2
-
-    from eyesync.clients.vision.targets import to_gray
-
-    return bool(cv2.checkChessboard(to_gray(image), tuple(grid_size)))
+        return message
 
 
 def _same_camera(a: dict, b: dict) -> bool:

@@ -20,7 +20,8 @@ from eyesync.clients.sim_cell.bag_writer import RoundTripConfig, write_round_tri
 from eyesync.service.batch import solve_log
 from eyesync.service.log import LogWriter, read_log
 from eyesync.service.log import is_rosbag
-from eyesync.service.rosbag_input import BagOptions, one_line
+from eyesync.clients.vision.lines import one_line
+from eyesync.service.rosbag_input import BagOptions
 
 
 @pytest.fixture(scope="module")
@@ -129,3 +130,44 @@ def test_refined_intrinsics_agree_within_noise(refined):
     for name in ("time_offset", "scale_error", "rotation_error"):
         a, b = est_log[name], est_bag[name]
         assert abs(a["value"] - b["value"]) < max(a["sigma"], b["sigma"]), (name, a, b)
+
+
+def test_detect_with_lines_gives_the_bags_detections_as_solve_reads_them(solved):
+    """``eyesync detect BAG --lines``: board images to camera/target, the others to camera/line, message for
+    message what the bag's solve path reads (``service/rosbag_input.py``)."""
+    from eyesync.clients.vision.detect import run_detect, target_from_setup
+    from eyesync.clients.vision.sources import open_source
+    from eyesync.clients.vision.targets import TargetDetector
+    from eyesync.service.rosbag_input import RosbagInput
+
+    rt = solved[0]
+    spec, _ = target_from_setup(rt.bag_setup)
+    got: dict[str, list] = {"camera/target": [], "camera/line": []}
+    summary = run_detect(open_source(str(rt.bag)), TargetDetector(spec),
+                         [lambda topic, message: got[topic].append(message)], report=None, lines=True)
+    read = {"camera/target": [], "camera/line": []}
+    for topic, message in RosbagInput(rt.bag, BagOptions(setup=rt.bag_setup), on_problem=lambda _: None).messages():
+        if topic in read:
+            read[topic].append(message)
+    assert len(got["camera/target"]) == rt.counts["board_images"] == 8
+    assert len(got["camera/line"]) == rt.counts["line_images"] and summary.lines == rt.counts["line_images"]
+    assert got == read
+    assert [m["seq"] for m in got["camera/line"]] == list(range(summary.lines))
+
+
+def test_the_cli_writes_both_kinds_to_a_log_and_says_how_many(solved, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    rt = solved[0]
+    setup = tmp_path / "setup.json"
+    setup.write_text(json.dumps(rt.bag_setup))
+    out = tmp_path / "detected.mcap"
+    r = subprocess.run([sys.executable, "-m", "eyesync.clients.cli", "detect", str(rt.bag), "--setup", str(setup),
+                        "--lines", "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    topics = [rec.topic for rec in read_log(out)]
+    n_lines = rt.counts["line_images"]
+    assert topics.count("camera/target") == 8 and topics.count("camera/line") == n_lines
+    assert f"found (8 board, {n_lines} line)" in r.stderr

@@ -122,6 +122,11 @@ WARPS = [(8.0, (2e-4, -1e-4)), (-25.0, (-3e-4, 2e-4)), (172.0, (1e-4, 3e-4))]
 # --- (a) rendered and warped images against truth ------------------------------------------------
 
 
+
+def into(messages: list):
+    """A sink that keeps the messages (their topics dropped)."""
+    return lambda topic, message: messages.append(message)
+
 def test_rendered_chessboard_corners_match_truth(sim_views):
     """The cell's 9 x 7 board is symmetric under a half turn: corner 0 is the end nearer the image's top-left."""
     detector = TargetDetector(TargetSpec.from_json(SIM_TARGET))
@@ -261,7 +266,7 @@ def test_bad_images_are_counted_and_skipped(tmp_path, sim_views, capsys):
     cv2.imwrite(str(folder / "f_wrong_size.png"), cv2.resize(image, (2 * w, 2 * h)))
     detector = TargetDetector(TargetSpec.from_json(SIM_TARGET))
     messages = []
-    summary = run_detect(folder_frames(folder, period=0.5), detector, [messages.append], image_size=(w, h),
+    summary = run_detect(folder_frames(folder, period=0.5), detector, [into(messages)], image_size=(w, h),
                          report=sys.stderr)
     assert summary.found == 1 and len(messages) == 1
     assert dict(summary.skipped) == {"no_board": 1, "partial_board": 1, "blurred": 1, "unreadable": 1,
@@ -359,7 +364,7 @@ def test_video_frames_are_stamped_by_their_times(tmp_path):
         writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
     writer.release()
     messages = []
-    summary = run_detect(open_source(str(path)), TargetDetector(spec), [messages.append], report=None)
+    summary = run_detect(open_source(str(path)), TargetDetector(spec), [into(messages)], report=None)
     assert summary.found == 4
     np.testing.assert_allclose([m["stamp"] for m in messages], [0.0, 0.1, 0.2, 0.3], atol=1e-6)
 
@@ -405,7 +410,7 @@ def test_stamps_file_and_an_interrupted_run(tmp_path, sim_views):
     stamps.write_text("view_0.png,1.0\nview_2.png,3.0\n")
     detector = TargetDetector(TargetSpec.from_json(SIM_TARGET))
     messages = []
-    summary = run_detect(folder_frames(folder, stamps=stamps), detector, [messages.append], report=None)
+    summary = run_detect(folder_frames(folder, stamps=stamps), detector, [into(messages)], report=None)
     assert summary.line() == "3 images: 2 found, 1 skipped (no_stamp 1)"
     assert [m["stamp"] for m in messages] == [1.0, 3.0] and [m["seq"] for m in messages] == [0, 1]
 

@@ -22,14 +22,16 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
+from eyesync.clients.vision.sources import open_source
 from eyesync.clients.vision.targets import TargetDetector, TargetError, TargetSpec
+from eyesync.factors.errors import EyesyncError
 from eyesync.factors.camera import Camera
 from eyesync.factors.kinematics import KR6_R900_NOMINAL, Robot
 from eyesync.factors.robots import PANDA
 from eyesync.service import messages as contract
 from eyesync.service.batch import solve_log
 from eyesync.service.estimator import EstimatorConfig
-from eyesync.service.log import LogWriter, is_rosbag
+from eyesync.service.log import LogWriter, is_rosbag, read_log
 from eyesync.service.rosbag_input import (BagError, BagOptions, RosbagInput, TfChain, camera_from_info,
                                   parse_target_text, read_camera_info_yaml, robot_from_name_or_file, robot_from_urdf)
 from eyesync.simdata.board import T_FLANGE_CAMERA_TRUE, view_pool
@@ -479,6 +481,36 @@ def test_cli_solves_a_bag_with_flags(bags, tmp_path):
     assert "wrong_size 1" in r.stderr  # the skipped images are reported per bag
     r = run(["solve", str(bags["mcap"]), "--setup", str(setup), "--out", str(out)])
     assert r.returncode == 1 and "no target" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_detect_reads_a_bags_image_topic_as_solve_does(bags, tmp_path):
+    """``eyesync detect BAG``: the image topic alone, the same detections as the bag's solve path."""
+    _, messages, _ = read_all(bags["sqlite3"])
+    targets = [m for topic, m in messages if topic == "camera/target"]
+    setup = tmp_path / "setup.json"
+    setup.write_text(json.dumps(setup_json()))
+    out = tmp_path / "detected.mcap"
+    r = run(["detect", str(bags["sqlite3"]), "--setup", str(setup), "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    got = [json.loads(rec.data) for rec in read_log(out)]
+    assert got == targets  # stamps, seq, corners: the same detector on the same pixels
+    assert f"{N_VIEWS + 2} images: {N_VIEWS} found, 2 skipped (no_board 1, wrong_size 1)" in r.stderr
+
+
+def test_detect_takes_a_bag_of_images_alone_and_says_which_topics_it_has(scene, tmp_path):
+    bag = write_bag(tmp_path / "images_only", "mcap", [r for r in cell_records(scene, bad_images=False, extras=False)
+                                                       if r[0] == "/camera/color/image_raw"])
+    frames = list(open_source(str(bag)))
+    assert [f.name for f in frames] == [f"frame_{k:06d}" for k in range(N_VIEWS)] and not any(f.problem for f in frames)
+    np.testing.assert_allclose([f.stamp for f in frames], [view_stamp(k) for k in range(N_VIEWS)], atol=1e-9)
+    np.testing.assert_array_equal(frames[0].image[..., 0], scene["images"][0])  # mono8, as BGR
+    with pytest.raises(BagError, match="neither joint states"):  # a solve needs joints or tf; detect only images
+        list(RosbagInput(bag, BagOptions(setup=setup_json())).messages())
+    with pytest.raises(EyesyncError, match="no topic /camera/left in the bag .its image topics: "
+                                           "/camera/color/image_raw"):
+        open_source(str(bag), topic="/camera/left")
+    with pytest.raises(EyesyncError, match="--topic is for a ROS 2 bag only"):
+        open_source(str(tmp_path), topic="/camera/left")
 
 
 # ----------------------------------------------------------------------------

@@ -1,11 +1,13 @@
-"""``eyesync detect``: images in, the contract's ``camera/target`` messages out.
+"""``eyesync detect``: images in, the contract's ``camera/target`` (and ``camera/line``) messages out.
 
 Every frame of a source (:mod:`clients.vision.sources`) goes through one
 :class:`~clients.vision.targets.TargetDetector`; each detection becomes a
 TargetDetection (``seq`` counting the detections from 0) for the sinks: an MCAP
-log (:class:`service.log.LogWriter`), JSON lines, Zenoh. A frame without a
-usable board is skipped with one line naming its reason and counted; nothing
-about one image stops the run.
+log (:class:`service.log.LogWriter`), JSON lines, Zenoh. With ``lines``, an image
+in which no part of the board is found is a line image: the dark line's centre
+(:func:`clients.vision.lines.line_message`) becomes a LineDetection (its own
+``seq``). A frame without a usable board (or line) is skipped with one line naming
+its reason and counted; nothing about one image stops the run.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, TextIO
 
+from eyesync.clients.vision.lines import line_message, may_hold_board
 from eyesync.clients.vision.sources import Frame
 from eyesync.clients.vision.targets import Rejected, TargetDetector, TargetSpec
 from eyesync.factors.errors import EyesyncError
@@ -25,6 +28,7 @@ from eyesync.factors.errors import EyesyncError
 log = logging.getLogger(__name__)
 
 TOPIC = "camera/target"
+LINE_TOPIC = "camera/line"
 
 
 @dataclass
@@ -34,7 +38,9 @@ class Summary:
     Attributes
     ----------
     found : int
-        Images that gave a detection (the messages sent).
+        Images that gave a detection (the messages sent), line images among them.
+    lines : int
+        Of those, line images (``camera/line``).
     skipped : Counter
         Images skipped, by reason: ``no_board``, ``partial_board``, ``blurred``,
         ``unreadable``, ``wrong_size``, ``no_stamp``.
@@ -43,6 +49,7 @@ class Summary:
     """
 
     found: int = 0
+    lines: int = 0
     skipped: Counter = field(default_factory=Counter)
     interrupted: bool = False
 
@@ -53,13 +60,16 @@ class Summary:
     def line(self) -> str:
         """``12 images: 9 found, 3 skipped (blurred 1, no_board 2)``."""
         text = f"{self.images} image{'' if self.images == 1 else 's'}: {self.found} found"
+        if self.lines:
+            text += f" ({self.found - self.lines} board, {self.lines} line)"
         if self.skipped:
             reasons = ", ".join(f"{r} {n}" for r, n in sorted(self.skipped.items()))
             text += f", {sum(self.skipped.values())} skipped ({reasons})"
         return text + ("; interrupted" if self.interrupted else "")
 
     def as_dict(self) -> dict:
-        return {"images": self.images, "found": self.found, "skipped": dict(sorted(self.skipped.items()))}
+        return {"images": self.images, "found": self.found, "lines": self.lines,
+                "skipped": dict(sorted(self.skipped.items()))}
 
 
 def target_from_setup(setup: dict) -> tuple[TargetSpec, tuple[int, int] | None]:
@@ -94,8 +104,9 @@ def read_setup(path: str) -> dict:
     return obj
 
 
-def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Callable[[dict], None]], *,
-               image_size: tuple[int, int] | None = None, report: TextIO | None = sys.stderr) -> Summary:
+def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Callable[[str, dict], None]], *,
+               image_size: tuple[int, int] | None = None, report: TextIO | None = sys.stderr,
+               lines: bool = False) -> Summary:
     """Detect the target in every frame and hand each TargetDetection to every sink.
 
     Parameters
@@ -103,11 +114,14 @@ def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Ca
     frames : iterable of Frame
     detector : TargetDetector
     sinks : list of callables
-        Each called with every message (a dict), in order.
+        Each called with every message's topic and the message (a dict), in order.
     image_size : (int, int), optional
         The Setup camera's ``(width, height)`` (px): an image of another size is skipped (``wrong_size``).
     report : text stream, optional
         One line per skipped image goes here.
+    lines : bool
+        An image with no part of the board (``no_board``) is a line image: its LineDetection goes to the
+        sinks (``camera/line``); one without a line either stays skipped as ``no_board``.
 
     Returns
     -------
@@ -130,13 +144,24 @@ def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Ca
                 skip(frame, "wrong_size", f"{w} x {h} px, the Setup's camera is {image_size[0]} x {image_size[1]}")
                 continue
             try:
+                if lines and not may_hold_board(frame.image, detector.spec):
+                    raise Rejected("no_board", "OpenCV's quick chessboard test failed")
                 detection = detector.detect(frame.image)
             except Rejected as rejected:
-                skip(frame, rejected.reason, rejected.detail)
+                line = (line_message(frame.image, frame.stamp, summary.lines)
+                        if lines and rejected.reason == "no_board" else None)
+                if line is None:
+                    skip(frame, rejected.reason, rejected.detail + (" and no line" if lines and
+                                                                     rejected.reason == "no_board" else ""))
+                    continue
+                for sink in sinks:
+                    sink(LINE_TOPIC, line)
+                summary.found += 1
+                summary.lines += 1
                 continue
-            message = detection.message(frame.stamp, summary.found)
+            message = detection.message(frame.stamp, summary.found - summary.lines)
             for sink in sinks:
-                sink(message)
+                sink(TOPIC, message)
             summary.found += 1
             log.debug("%s: %d points, edge width %.2f px", frame.name, len(detection.ids), detection.edge_width_px)
     except KeyboardInterrupt:
@@ -149,27 +174,28 @@ def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Ca
 
 
 class McapSink:
-    """``camera/target`` messages into a contract MCAP log (``log_time`` = when each was detected)."""
+    """Detections into a contract MCAP log under their topics (``log_time`` = when each was detected)."""
 
     def __init__(self, path: str | Path):
         from eyesync.service.log import LogWriter
 
         self._writer = LogWriter(path)
 
-    def __call__(self, message: dict) -> None:
-        self._writer.write(TOPIC, message)
+    def __call__(self, topic: str, message: dict) -> None:
+        self._writer.write(topic, message)
 
     def close(self) -> None:
         self._writer.close()
 
 
 class JsonLinesSink:
-    """One compact JSON object per line on a text stream."""
+    """One compact JSON object per line on a text stream: the message as it stands (a line's has ``points``, a
+    board's ``corners``)."""
 
     def __init__(self, stream: TextIO):
         self._stream = stream
 
-    def __call__(self, message: dict) -> None:
+    def __call__(self, topic: str, message: dict) -> None:
         self._stream.write(json.dumps(message, separators=(",", ":")) + "\n")
         self._stream.flush()
 
@@ -178,7 +204,7 @@ class JsonLinesSink:
 
 
 class ZenohSink:
-    """Puts each message on ``<prefix>/<robot>/camera/target`` through a robot bridge's session.
+    """Puts each message on ``<prefix>/<robot>/camera/target`` (or ``camera/line``) through a robot bridge's session.
 
     The bridge's ``seq`` counts its puts from 0: the same numbers as the log's,
     since every detection is put. Messages put while no service listens are lost
@@ -196,8 +222,11 @@ class ZenohSink:
             self._bridge.close()
             raise
 
-    def __call__(self, message: dict) -> None:
-        self._bridge.put_target(message["stamp"], message["corners"], message["object_points"])
+    def __call__(self, topic: str, message: dict) -> None:
+        if topic == LINE_TOPIC:
+            self._bridge.put_line(message["stamp"], message["points"])
+        else:
+            self._bridge.put_target(message["stamp"], message["corners"], message["object_points"])
 
     def close(self) -> None:
         self._bridge.close()

@@ -2,6 +2,8 @@
 
 Pixels in the contract's convention (u right, v down, (0, 0) the centre of the
 top-left pixel): the output is a ``camera/line`` payload's ``points`` as it stands.
+:func:`line_message` makes that payload from an image without the board (``eyesync detect --lines``,
+a bag's line images in ``service/rosbag_input.py``).
 """
 
 from __future__ import annotations
@@ -79,3 +81,73 @@ def detect_line(image: np.ndarray, rows: np.ndarray | None = None, *, min_contra
     ok &= total > 0.0
     u = peak_at + (weight @ offsets.astype(np.float32)) / np.where(total > 0.0, total, 1.0)
     return np.column_stack([u[ok].astype(float), rows[ok].astype(float)])
+
+
+MIN_LINE_POINTS = 2
+"""Fewest line points of a ``camera/line`` message from a line image (the contract's least)."""
+
+
+def line_image_rows(height: int, n_rows: int) -> np.ndarray:
+    """Rows (int, shape (n_rows,)) the line detector samples in an image ``height`` px high:
+    ``round(20 + k (H - 40) / (n_rows - 1))``, ``k = 0 .. n_rows - 1`` (20 px clear of the top and bottom), as
+    the simulated cell's vision node."""
+    if n_rows == 1:
+        return np.array([round(0.5 * (height - 1))])
+    return np.round(20.0 + np.arange(n_rows) * (height - 40.0) / (n_rows - 1)).astype(int)
+
+
+LINE_TOLERANCE_PX = 4.0
+"""How far a row's line point may lie from the image's line (:func:`one_line`), px."""
+
+
+def one_line(points_uv: np.ndarray, tolerance_px: float = LINE_TOLERANCE_PX) -> np.ndarray:
+    """The points (M, 2) of ``points_uv`` (N, 2) px that lie on one line ``u(v)``: the others are not the line.
+
+    The row-wise detector takes each row's darkest run; where something else dark is in the image
+    (a calibration board beside the cable), some rows find that instead. The line is the straight
+    ``u = a + b v`` through two of the points that most points lie within ``tolerance_px`` of, then a
+    parabola ``u(v)`` fitted to those; the points within ``tolerance_px`` of it are kept, in their order.
+    """
+    uv = np.asarray(points_uv, dtype=float).reshape(-1, 2)
+    if len(uv) < 3:
+        return uv
+    i, j = np.triu_indices(len(uv), k=1)
+    dv = uv[j, 1] - uv[i, 1]
+    ok = dv != 0.0  # one point per row: always so for the detector's output
+    i, j = i[ok], j[ok]
+    b = (uv[j, 0] - uv[i, 0]) / dv[ok]
+    a = uv[i, 0] - b * uv[i, 1]
+    near = np.abs(a[:, None] + b[:, None] * uv[None, :, 1] - uv[None, :, 0]) <= tolerance_px  # (pairs, N)
+    best = near[np.argmax(near.sum(axis=1))]
+    if best.sum() >= 3:
+        c = np.polyfit(uv[best, 1], uv[best, 0], 2 if best.sum() >= 4 else 1)
+        best = np.abs(np.polyval(c, uv[:, 1]) - uv[:, 0]) <= tolerance_px
+    return uv[best]
+
+
+LINE_ROWS = 30
+"""Rows of a line image the detector samples by default (:func:`line_image_rows`)."""
+
+
+def line_message(image: np.ndarray, stamp: float, seq: int, n_rows: int = LINE_ROWS) -> dict | None:
+    """The ``camera/line`` payload of a line image (an image without the board), or None when fewer than
+    ``MIN_LINE_POINTS`` rows found the line (neither board nor line: the caller counts it ``no_board``)."""
+    points = one_line(detect_line(image, line_image_rows(image.shape[0], n_rows)))
+    if len(points) < MIN_LINE_POINTS:
+        return None
+    return {"stamp": float(stamp), "seq": int(seq), "points": points.tolist()}
+
+
+def may_hold_board(image: np.ndarray, spec) -> bool:
+    """Whether ``image`` may hold the chessboard of ``spec`` (``clients.vision.targets.TargetSpec``): OpenCV's
+    quick test (``CALIB_CB_FAST_CHECK``'s, ~2 ms); True for other targets (no such test).
+
+    Where line images are expected, it keeps the full search (~0.15 s on an image without a board:
+    ``findChessboardCornersSB``, then the classic search and the partial-board test) to the images
+    that may hold the board.
+    """
+    if spec.type != "chessboard":
+        return True
+    import cv2
+
+    return bool(cv2.checkChessboard(to_gray(image), tuple(spec.grid_size)))

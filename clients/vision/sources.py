@@ -1,4 +1,4 @@
-"""Where images come from: a folder of image files, a video file, or a live camera.
+"""Where images come from: a folder of image files, a video file, a live camera, or a ROS 2 bag's image topic.
 
 Each source yields :class:`Frame`\\ s in order. A frame that cannot be used as an
 image (a file OpenCV cannot read, an image without a stamp) comes with its
@@ -7,9 +7,9 @@ a source that cannot be opened at all is an :class:`~factors.errors.EyesyncError
 
 Stamps (s) are what the contract calls the camera's clock: from a
 ``filename,stamp`` CSV or ``index * period`` for a folder, the frames'
-presentation times for a video, and the host's wall clock just after each
-frame is read for a live camera (the exposure was earlier by the driver's
-latency: ``time_offset`` is estimated for exactly this).
+presentation times for a video, the images' header stamps for a bag, and the
+host's wall clock just after each frame is read for a live camera (the exposure
+was earlier by the driver's latency: ``time_offset`` is estimated for exactly this).
 """
 
 from __future__ import annotations
@@ -54,25 +54,36 @@ class Frame:
 
 
 def open_source(source: str, *, stamps: str | os.PathLike | None = None, period: float = 1.0,
-                max_frames: int | None = None) -> Iterator[Frame]:
-    """The frames of ``source``: a folder, a video file, or a camera index (an integer).
+                max_frames: int | None = None, topic: str | None = None) -> Iterator[Frame]:
+    """The frames of ``source``: a ROS 2 bag, a folder, a video file, or a camera index (an integer).
 
     Parameters
     ----------
     source : str
-        A folder of images, a video file, or ``"0"``, ``"1"``, ... for a live camera.
+        A rosbag2 (a folder with ``metadata.yaml``, a ``.db3`` or ROS 2 ``.mcap`` file), a folder of images,
+        a video file, or ``"0"``, ``"1"``, ... for a live camera.
     stamps : path, optional
         Folder only: a CSV of ``filename,stamp`` rows (a header row is allowed).
     period : float
         Folder only, without ``stamps``: image ``i`` is stamped ``i * period`` (s).
     max_frames : int, optional
         Stop after this many frames (a live camera runs until then or until interrupted).
+    topic : str, optional
+        Bag only: its ``sensor_msgs/Image`` or ``CompressedImage`` topic (default ``/camera/color/image_raw``,
+        or that name with ``/compressed``).
     """
+    from eyesync.service.log import is_rosbag
+
     if max_frames is not None and max_frames < 1:
         raise EyesyncError(f"max_frames must be >= 1, got {max_frames}")
-    if stamps is not None and not Path(source).is_dir():
-        raise EyesyncError("--stamps is for a folder of images only (a video's frames carry their own times)")
-    if source.isdigit():
+    bag = is_rosbag(source)
+    if stamps is not None and (bag or not Path(source).is_dir()):
+        raise EyesyncError("--stamps is for a folder of images only (a video's or a bag's frames carry their times)")
+    if topic is not None and not bag:
+        raise EyesyncError("--topic is for a ROS 2 bag only")
+    if bag:
+        frames = bag_frames(source, topic)
+    elif source.isdigit():
         frames = camera_frames(int(source))
     elif Path(source).is_dir():
         frames = folder_frames(source, stamps=stamps, period=period)
@@ -152,6 +163,26 @@ def read_stamps(path: str | os.PathLike) -> dict[str, float]:
     if not table:
         raise EyesyncError(f"{path}: no filename,stamp rows")
     return table
+
+
+def bag_frames(path: str | os.PathLike, topic: str | None = None) -> Iterator[Frame]:
+    """The images of a ROS 2 bag's image ``topic`` (``service.rosbag_input.RosbagInput.image_frames``)."""
+    from eyesync.service.rosbag_input import BagOptions, RosbagInput
+
+    options = BagOptions() if topic is None else BagOptions(image=topic)
+    frames = RosbagInput(path, options).image_frames()
+    # The bag opened and its topic found now (one-line errors before the first frame), not at the first next()
+    first = next(frames, None)
+    return _chain(first, frames)
+
+
+def _chain(first: Frame | None, rest: Iterator[Frame]) -> Iterator[Frame]:
+    try:
+        if first is not None:
+            yield first
+            yield from rest
+    finally:
+        rest.close()
 
 
 def video_frames(path: str | os.PathLike) -> Iterator[Frame]:
