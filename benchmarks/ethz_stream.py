@@ -6,7 +6,12 @@ SR300, 56 s of continuous motion) is contract v2: ``flange_pose`` at 50 Hz, ``ca
 the data: the lag from an AX = XB rotation misfit over a lag grid (contract dt = -lag, +-~10 ms) and
 OpenCV Daniilidis on a 1 s subsample at that lag. This script solves the log exactly as ``eyesync solve``
 does (``service.batch.solve_log``), prints dt and X with their sigmas and compares them with those
-figures; nothing of the reference method is redone here.
+figures, and with the time offset of that repository's own time alignment (its README's
+``compute_aligned_poses`` step, ``time_alignment.calculate_time_offset``), redone here from its description
+on the two CSVs it was developed on (``shared/real/ethz_robot_arm_stream/``), for comparison only:
+both orientation streams resampled by SLERP at the coarser mean step, the angular velocity between
+samples, clipped at a percentile (99.5 robot, 99 camera) and smoothed by a 25-sample box, the norms
+cross-correlated, the best lag the offset.
 
     python benchmarks/ethz_stream.py [--log PATH] [--check PATH]
 
@@ -36,6 +41,9 @@ from provenance import git_describe, run_meta, write_json  # noqa: E402
 from eyesync.service.batch import estimator_from_log  # noqa: E402
 
 INPUTS = REPO.parent / "shared" / "real" / "inputs"
+STREAM = REPO.parent / "shared" / "real" / "ethz_robot_arm_stream"
+ROBOT_CSV = STREAM / "robot_arm_complete_bag_color_and_ir_base_link_sr300_hinge.csv"  # base_link -> hinge, 50 Hz
+CAMERA_CSV = STREAM / "robot_arm_complete_bag_color_and_ir_target_ir.csv"  # target -> ir camera, 30 Hz
 LOG = INPUTS / "ethz_stream_v2.mcap"
 CHECK = INPUTS / "ethz_stream_v2.check.json"
 REFERENCE_DT_TOLERANCE = 0.010  # s: the reference's lag curve is shallow, +-~10 ms (its README)
@@ -50,6 +58,44 @@ def reference_figures(check: dict) -> dict:
             "X_t_mm": d["t_mm"], "T_base_target_t_mm": d["T_base_target_t_mm"],
             "T_base_target_spread_pos_mm": d["T_base_target_spread_pos_mm"], "method": "Daniilidis, 57 poses 1 s "
             "apart, at the lag of an AX=XB rotation misfit grid"}
+
+
+def read_pose_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (N,) s and quaternions (N, 4) ``x, y, z, w`` of a ``t, x, y, z, qx, qy, qz, qw`` CSV."""
+    rows = np.loadtxt(path, delimiter=",")
+    return rows[:, 0], rows[:, 4:8]
+
+
+def angular_speed_signal(t: np.ndarray, q: np.ndarray, step: float, kernel: int, clip_percentile: float):
+    """The ethz alignment's signal: SLERP at ``step``, angular velocity between samples (rad/s), clipped at
+    ``clip_percentile`` of its entries, smoothed by a ``kernel``-sample box, its norm; with the samples' times."""
+    from scipy import ndimage
+    from scipy.spatial.transform import Slerp
+
+    samples = np.linspace(t[0], t[-1], int((t[-1] - t[0]) / step) + 1)
+    R = Slerp(t, Rotation.from_quat(q))(samples)
+    w = (R[:-1].inv() * R[1:]).as_rotvec() / np.diff(samples)[:, None]  # its norm does not depend on the frame
+    cap = np.percentile(w, clip_percentile)
+    w = ndimage.uniform_filter1d(np.clip(w, -cap, cap), kernel, axis=0, mode="constant")
+    return samples[:-1], np.linalg.norm(w, axis=1)
+
+
+def ethz_time_offset(robot_csv: Path = ROBOT_CSV, camera_csv: Path = CAMERA_CSV) -> dict:
+    """The offset (s) hand_eye_calibration's alignment adds to the robot's stamps to put them on the camera's
+    clock, and the contract's dt it means (dt = -offset: a camera stamp t is robot time t + dt)."""
+    from scipy import signal
+
+    t_a, q_a = read_pose_csv(robot_csv)
+    t_b, q_b = read_pose_csv(camera_csv)
+    step = max(np.mean(np.diff(t_a)), np.mean(np.diff(t_b)))  # the coarser of the two, as there
+    s_a, w_a = angular_speed_signal(t_a, q_a, step, 25, 99.5)
+    s_b, w_b = angular_speed_signal(t_b, q_b, step, 25, 99.0)
+    corr = signal.correlate(w_b, w_a)
+    lag = np.arange(-len(w_a) + 1, len(w_b))[int(np.argmax(corr))]
+    offset = step * lag + s_b[0] - s_a[0]
+    return {"offset_s": float(offset), "contract_dt_s": float(-offset), "step_s": float(step),
+            "method": "hand_eye_calibration's time alignment (angular-speed cross-correlation at the coarser "
+                      "step), redone in this benchmark"}
 
 
 def compare(est: dict, ref: dict) -> dict:
@@ -102,8 +148,12 @@ def main(argv: list[str] | None = None) -> dict:
         "read_validate_s": t_read, "solve_s": t_solve, "lm_s": s["solver"]["seconds"],
         "lm_iterations": s["solver"]["iterations"], "kinematics": est["kinematics"]["model"]["reason"],
     }
+    ethz = ethz_time_offset() if ROBOT_CSV.exists() and CAMERA_CSV.exists() else None
+    if ethz is not None:
+        ethz["eyesync_dt_minus_this_ms"] = 1e3 * (dt["value"] - ethz["contract_dt_s"])
+        ethz["eyesync_dt_minus_this_sigmas"] = (dt["value"] - ethz["contract_dt_s"]) / dt["sigma"]
     result = {"meta": run_meta("ethz_stream.py", argv or [], git_describe(), t_read + t_solve),
-              "eyesync": figures, "reference": ref, "comparison": cmp}
+              "eyesync": figures, "reference": ref, "comparison": cmp, "ethz_time_alignment": ethz}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, result)
 
@@ -113,6 +163,13 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"dt      = {1e3 * dt['value']:+.1f} +- {1e3 * dt['sigma']:.1f} ms   reference {1e3 * ref['dt_s']:+.1f} "
           f"+- {1e3 * REFERENCE_DT_TOLERANCE:.0f} ms   difference {cmp['dt_minus_reference_ms']:+.1f} ms "
           f"({cmp['dt_minus_reference_sigmas']:+.1f} sigma)")
+    if ethz is not None:
+        print(f"dt of hand_eye_calibration's own time alignment {1e3 * ethz['contract_dt_s']:+.1f} ms (a whole number "
+              f"of its {1e3 * ethz['step_s']:.1f}-ms steps from the streams' starts)   eyesync minus it "
+              f"{ethz['eyesync_dt_minus_this_ms']:+.1f} ms ({ethz['eyesync_dt_minus_this_ms'] / (1e3 * ethz['step_s']):+.2f}"
+              f" of a step)")
+    else:
+        print(f"(the ethz CSVs are not at {STREAM}: no comparison with its own time alignment)")
     print(f"X t     = {mm(figures['X_t_mm'])} +- {mm(figures['X_t_sigma_mm'])} mm   reference {mm(ref['X_t_mm'])} mm"
           f"   difference {mm(cmp['X_t_minus_reference_mm'])} mm = "
           f"{mm(cmp['X_t_minus_reference_sigmas'])} sigma")

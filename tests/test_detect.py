@@ -178,7 +178,8 @@ def test_rendered_charuco_corners_match_truth():
             errs.append(d.corners_uv - cell.true_corner_pixels(q)[d.ids])
     err = np.concatenate(errs)
     print(f"rendered ChArUco: {len(err)} corners, RMS {rms(err):.3f} px, max {np.abs(err).max():.3f} px")
-    assert rms(err) < 0.3 and np.abs(err).max() < 0.9
+    # Issue 12's bar, the chessboard's error on the same cell (0.15 px RMS); 0.142 measured on these 3 views.
+    assert rms(err) < 0.15 and np.abs(err).max() < 0.9
     assert np.all(np.abs(err.mean(axis=0)) < 0.05)  # half a pixel or texel off would show here
 
 

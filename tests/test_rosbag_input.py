@@ -551,3 +551,26 @@ def test_franka_tf_bag_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr
     t_mm = np.array(json.loads((tmp_path / "franka_bag_tf.json").read_text())["T_flange_camera"])[:3, 3] * 1e3
     assert np.linalg.norm(t_mm - DANIILIDIS_T_MM) < 15.0, t_mm
+
+
+def test_franka_bag_solves_alike_with_the_dh_and_the_urdf_setup_and_beats_the_dh_fixed_fit():
+    """``franka_setup_urdf.json`` (the Panda as its URDF) against ``franka_setup.json`` (modified DH): the same
+    Estimate with the kinematics held, and within its sigma with the default model (the corrections differ in
+    kind: joint-origin terms of the URDF, DH parameters of the table); the fitted model reproduces the corners
+    better than the DH-fixed reprojection fit."""
+    bag = franka("franka_bag")
+    setups = {name: json.loads(franka(f"{name}.json").read_text()) for name in ("franka_setup", "franka_setup_urdf")}
+
+    def solve(name: str, kinematics: str = "auto") -> dict:
+        return solve_log(bag, EstimatorConfig(kinematics=kinematics), on_problem=lambda _: None,
+                         bag=BagOptions(setup=setups[name]))
+
+    held = {name: solve(name, "fixed") for name in setups}
+    fitted = {name: solve(name) for name in setups}
+    np.testing.assert_allclose(held["franka_setup"]["T_flange_camera"], held["franka_setup_urdf"]["T_flange_camera"],
+                               atol=1e-9)
+    t = {name: np.array(e["T_flange_camera"])[:3, 3] for name, e in fitted.items()}
+    sigma = np.array(fitted["franka_setup"]["hand_eye_sigma"]["trans"])
+    assert np.all(np.abs(t["franka_setup"] - t["franka_setup_urdf"]) < 1.5 * sigma), (t, sigma)
+    for name in setups:
+        assert fitted[name]["stats"]["rms_reprojection_px"] < held[name]["stats"]["rms_reprojection_px"]
