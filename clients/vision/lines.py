@@ -8,6 +8,9 @@ a bag's line images in ``service/rosbag_input.py``).
 
 from __future__ import annotations
 
+import functools
+import itertools
+
 import numpy as np
 
 from eyesync.clients.vision.targets import to_gray
@@ -104,25 +107,43 @@ def one_line(points_uv: np.ndarray, tolerance_px: float = LINE_TOLERANCE_PX) -> 
     """The points (M, 2) of ``points_uv`` (N, 2) px that lie on one line ``u(v)``: the others are not the line.
 
     The row-wise detector takes each row's darkest run; where something else dark is in the image
-    (a calibration board beside the cable), some rows find that instead. The line is the straight
-    ``u = a + b v`` through two of the points that most points lie within ``tolerance_px`` of, then a
-    parabola ``u(v)`` fitted to those; the points within ``tolerance_px`` of it are kept, in their order.
+    (a calibration board beside the cable), some rows find that instead. The line is the parabola
+    ``u(v)`` through three of the points that most points lie within ``tolerance_px`` of (every triple,
+    or 5000 of them drawn with a fixed seed when there are more: a RANSAC without chance for 30 rows), then
+    the least-squares parabola through those; the points within ``tolerance_px`` of it are kept, in their
+    order. A parabola, not a straight line: a cable curved over the image left a straight line's band at
+    its ends (4 of 30 rows of a gentle curve, tests/test_line_detector.py).
     """
     uv = np.asarray(points_uv, dtype=float).reshape(-1, 2)
-    if len(uv) < 3:
+    if len(uv) < 4:
         return uv
-    i, j = np.triu_indices(len(uv), k=1)
-    dv = uv[j, 1] - uv[i, 1]
-    ok = dv != 0.0  # one point per row: always so for the detector's output
-    i, j = i[ok], j[ok]
-    b = (uv[j, 0] - uv[i, 0]) / dv[ok]
-    a = uv[i, 0] - b * uv[i, 1]
-    near = np.abs(a[:, None] + b[:, None] * uv[None, :, 1] - uv[None, :, 0]) <= tolerance_px  # (pairs, N)
+    v, u = uv[:, 1], uv[:, 0]
+    i, j, k = _triples(len(uv))
+    vi, vj, vk, ui, uj, uk = v[i], v[j], v[k], u[i], u[j], u[k]
+    with np.errstate(divide="ignore", invalid="ignore"):  # one point per row: a triple shares no v
+        # The parabola c0 + c1 v + c2 v^2 through each triple (Lagrange's form, expanded): (triples,) each
+        wi, wj, wk = ui / ((vi - vj) * (vi - vk)), uj / ((vj - vi) * (vj - vk)), uk / ((vk - vi) * (vk - vj))
+        c2 = wi + wj + wk
+        c1 = -(wi * (vj + vk) + wj * (vi + vk) + wk * (vi + vj))
+        c0 = wi * vj * vk + wj * vi * vk + wk * vi * vj
+    at = c0[:, None] + v * (c1[:, None] + v * c2[:, None])  # (triples, N)
+    near = np.abs(at - u) <= tolerance_px
     best = near[np.argmax(near.sum(axis=1))]
-    if best.sum() >= 3:
-        c = np.polyfit(uv[best, 1], uv[best, 0], 2 if best.sum() >= 4 else 1)
-        best = np.abs(np.polyval(c, uv[:, 1]) - uv[:, 0]) <= tolerance_px
-    return uv[best]
+    c = np.polyfit(v[best], u[best], 2 if best.sum() >= 4 else 1)
+    return uv[np.abs(np.polyval(c, v) - u) <= tolerance_px]
+
+
+_MAX_TRIPLES = 5000  # one_line's parabolas tried at most (30 rows: 4060, all of them)
+
+
+@functools.lru_cache(maxsize=8)
+def _triples(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index triples ``i < j < k`` of ``n`` points: all of them, or ``_MAX_TRIPLES`` drawn with a fixed seed."""
+    i, j, k = np.array(list(itertools.combinations(range(n), 3)), dtype=np.intp).reshape(-1, 3).T
+    if len(i) > _MAX_TRIPLES:
+        pick = np.sort(np.random.default_rng(0).choice(len(i), _MAX_TRIPLES, replace=False))
+        i, j, k = i[pick], j[pick], k[pick]
+    return i, j, k
 
 
 LINE_ROWS = 30
