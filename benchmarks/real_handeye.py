@@ -1,7 +1,7 @@
 """Hand-eye calibration on a real robot, judged by held-out prediction: JAKA Zu7, 45 static ChArUco views.
 
-The data (``shared/real/jaka_zu7_charuco``, public: MatthewJin001/3Ddata) hold joint angles, undistorted
-ChArUco corners and no ground truth. So the test is prediction: K-fold over the views, calibrate on the
+The data (``shared/real/jaka_zu7_charuco``, public: MatthewJin001/3Ddata) hold joint angles, "undistorted"
+ChArUco corners (they keep the lens's distortion: ``CAMERA_SIGMA``) and no ground truth. So the test is prediction: K-fold over the views, calibrate on the
 training views, then predict the corners of each held-out view from the published Estimate alone — FK of
 ``Estimate.kinematics`` (the calibrated robot), ``T_flange_camera``, ``T_base_target`` and the intrinsics,
 exactly as a client of the contract would — and report the RMS pixel error against the detected corners.
@@ -14,7 +14,7 @@ into 5 folds; for eyesync's "auto" and "fixed" the leave-one-view-out jackknife 
 partition) and, with ``--partitions N``, the fold spread over N partitions (seeds 0..N-1) put it beside
 its scatter.
 
-    python benchmarks/real_handeye.py [--folds 5] [--seed 0] [--partitions 8] [--no-jackknife]
+    python benchmarks/real_handeye.py [--folds 5] [--seed 0] [--partitions 8] [--no-jackknife] [--camera-held]
 
 writes ``benchmarks/results/real_handeye.json`` and prints a table.
 """
@@ -53,12 +53,27 @@ JAKA_DH = [
 ]
 
 
-def load_views(data: Path = DATA) -> tuple[dict, list[dict]]:
-    """The Setup and the views ``[{"q": (6,), "corners": (24, 2), "object_points": (24, 3)}]``."""
+# The camera as the data determine it. K is exact for these pixels: the data set's README recovers it from
+# the corners' own depth deprojection (residual 1e-5 px). Their "undistortion" is not: with the distortion
+# free, all 45 views determine k1 0.099 +- 0.0035, k2 -0.216 +- 0.011, p1 0.0037 +- 0.0003 (12-28 sigma;
+# the DH-held fit: 0.078, -0.166, 0.0065), a lens distortion of the size a RealSense D415's colour camera
+# has, whose SDK may report it as 0: "undistorted" pixels then keep it. Held at 0, the DH corrections had
+# absorbed it: held-out 1.48 px, X jackknife 2.37 mm; free, 1.25 px and 1.74 mm (docs/benchmarks.md, "Real
+# robots"). So the Setup declares K exact (a sigma of 0.001 px) and the distortion unknown (0.1: wide).
+CAMERA_SIGMA = {"f": 1e-3, "c": 1e-3, "dist": 0.1}
+
+
+def load_views(data: Path = DATA, camera_sigma: dict | None = CAMERA_SIGMA) -> tuple[dict, list[dict]]:
+    """The Setup and the views ``[{"q": (6,), "corners": (24, 2), "object_points": (24, 3)}]``.
+
+    ``camera_sigma``: the Setup camera's ``sigma`` (``CAMERA_SIGMA``: K exact, the distortion free); None holds
+    K and a zero distortion, as the data set's README has it (``--camera-held``)."""
     intr = json.loads((data / "derived" / "model_fit.json").read_text())["intrinsics_fit_undistorted_px"]
     K = [[intr["fx"], 0.0, intr["cx"]], [0.0, intr["fy"], intr["cy"]], [0.0, 0.0, 1.0]]
-    setup = {"robot": {"dh": JAKA_DH}, "camera": {"width": 1280, "height": 720, "K": K, "dist": [0.0] * 4},
-             "line_plane": {"normal": [0.0, 0.0, 1.0], "offset": 0.0}}
+    camera = {"width": 1280, "height": 720, "K": K, "dist": [0.0] * 4}
+    if camera_sigma is not None:
+        camera["sigma"] = dict(camera_sigma)
+    setup = {"robot": {"dh": JAKA_DH}, "camera": camera, "line_plane": {"normal": [0.0, 0.0, 1.0], "offset": 0.0}}
     joints = np.loadtxt(data / "robot" / "exjoint.txt")
     views = []
     with open(data / "derived" / "views.csv") as f:
@@ -80,9 +95,11 @@ def load_views(data: Path = DATA) -> tuple[dict, list[dict]]:
 SPREAD_MODELS = ("auto", "fixed")  # the criterion compares these two's X spreads
 
 
-def run(n_folds: int = 5, seed: int = 0, data: Path = DATA, jackknife: bool = True, partitions: int = 0) -> dict:
-    setup, views = load_views(data)
+def run(n_folds: int = 5, seed: int = 0, data: Path = DATA, jackknife: bool = True, partitions: int = 0,
+        camera_sigma: dict | None = CAMERA_SIGMA) -> dict:
+    setup, views = load_views(data, camera_sigma)
     result = cross_validate(setup, views, n_folds, seed)
+    result["camera_sigma"] = camera_sigma
     if jackknife:
         result["jackknife"] = {m: jackknife_x_spread(setup, views, m) for m in SPREAD_MODELS}
     if partitions:
@@ -108,13 +125,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--partitions", type=int, default=0, help="also the fold spread over this many partitions")
     ap.add_argument("--no-jackknife", action="store_true", help="skip the leave-one-view-out jackknife of X")
+    ap.add_argument("--camera-held", action="store_true",
+                    help="hold K and a zero distortion, as the data set's README has it (default: the distortion free)")
     ap.add_argument("--json", type=Path, default=REPO / "benchmarks" / "results" / "real_handeye.json")
     args = ap.parse_args(argv)
     if not (args.data / "derived" / "views.csv").exists():
         print(f"real_handeye: no JAKA data at {args.data}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    result = run(args.folds, args.seed, args.data, jackknife=not args.no_jackknife, partitions=args.partitions)
+    result = run(args.folds, args.seed, args.data, jackknife=not args.no_jackknife, partitions=args.partitions,
+                 camera_sigma=None if args.camera_held else CAMERA_SIGMA)
+    if result["camera_sigma"] is None:
+        print("camera: K and a zero distortion held (--camera-held)")
+    else:
+        print(f"camera: K exact, the distortion free (sigma {result['camera_sigma']})")
     print_table(result)
     print_spreads(result)
     return finish(result, "real_handeye.py", argv, t0, args.json)

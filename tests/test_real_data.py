@@ -36,7 +36,24 @@ def test_jaka_published_estimate_predicts_held_out_views():
     bench, held_out = _load("real_handeye"), _load("held_out")
     setup, views = bench.load_views()
     auto, fixed = (_heldout_rms(held_out, setup, views, k, 3) for k in ("auto", "fixed"))
-    assert auto < 1.6 and auto < 0.8 * fixed, (auto, fixed)  # measured 1.48 / 2.38 px with 5 folds
+    assert auto < 1.4 and auto < 0.8 * fixed, (auto, fixed)  # measured 1.25 / 2.31 px with 5 folds
+    held = _heldout_rms(held_out, bench.load_views(camera_sigma=None)[0], views, "auto", 3)
+    assert auto < 0.95 * held, (auto, held)  # the distortion held at 0: 1.48 px with 5 folds
+
+
+@pytest.mark.skipif(not (REAL / "jaka_zu7_charuco" / "derived" / "views.csv").exists(),
+                    reason="shared/real/jaka_zu7_charuco is absent")
+def test_jaka_undistorted_corners_keep_a_lens_distortion_the_data_determine():
+    """The data set's "undistorted" pixels: with the distortion free (``CAMERA_SIGMA``), the 45 views
+    determine k1 0.08-0.10 and k2 -0.17 to -0.22 at 12-28 sigma, with the DH-held fit as with the fitted robot."""
+    bench, held_out = _load("real_handeye"), _load("held_out")
+    setup, views = bench.load_views()
+    for kinematics in ("auto", "fixed"):
+        est = held_out.solve(setup, views, kinematics)
+        k, sigma = np.asarray(est["intrinsics"]["dist"]), np.asarray(est["intrinsics"]["sigma"]["dist"])
+        assert 0.06 < k[0] < 0.12 and -0.26 < k[1] < -0.13, k
+        assert np.all(np.abs(k[:3]) > 10 * sigma[:3]), (k, sigma)
+        np.testing.assert_allclose(est["intrinsics"]["K"], setup["camera"]["K"], atol=0.01)  # K held (0.001 px)
 
 
 @pytest.mark.skipif(not (REAL / "franka_panda_charuco" / "derived_charuco_corners.json").exists()
