@@ -654,46 +654,30 @@ class RosbagInput:
 
     def _detection(self, msg, conn, seq: Counter, detector, size, Rejected,
                    lines: bool) -> tuple[str, dict | None]:
-        """``("camera/target", TargetDetection)``, ``("camera/line", LineDetection)``, or ``(topic, None)``."""
-        from eyesync.clients.vision.lines import may_hold_board
+        """``("camera/target", TargetDetection)``, ``("camera/line", LineDetection)``, or ``(topic, None)``
+        (``clients.vision.detect.image_message``: the detector and the line reading of ``eyesync detect``)."""
+        from eyesync.clients.vision.detect import image_message
 
-        image = problem = None
+        problem = None
         try:
             stamp = ros2_msgs.stamp_seconds(msg.header.stamp)
             image = ros2_msgs.image_pixels(msg, conn.msgtype)
-        except ros2_msgs.Skip as skip:
-            problem = (skip.reason, skip.detail)
-        if problem is None:
             h, w = image.shape[:2]
             if size is not None and (w, h) != tuple(size):
                 problem = ("wrong_size", f"{w} x {h} px, the Setup's camera is {size[0]} x {size[1]}")
-        if problem is None and lines and not may_hold_board(image, detector.spec):
-            problem = ("no_board", "OpenCV's quick chessboard test failed")
-        elif problem is None:
-            try:
-                detection = detector.detect(image)
-            except Rejected as rejected:
-                problem = (rejected.reason, rejected.detail)
-        if problem is not None and problem[0] == "no_board" and lines:
-            return "camera/line", self._line(image, stamp, seq["camera/line"], conn.topic)
+            else:
+                topic, message = image_message(image, detector, stamp, seq, lines=lines,
+                                               line_rows=self.options.line_rows)
+        except ros2_msgs.Skip as skip:
+            problem = (skip.reason, skip.detail)
+        except Rejected as rejected:
+            problem = (rejected.reason, rejected.detail)
         if problem is not None:
             self.images.skipped[problem[0]] += 1
             log.info("%s: image %d skipped: %s (%s)", conn.topic, self.images.images, *problem)
             return "camera/target", None
-        self.images.found += 1
-        return "camera/target", detection.message(stamp, seq["camera/target"])
-
-    def _line(self, image: np.ndarray, stamp: float, seq: int, topic: str) -> dict | None:
-        """The LineDetection of a line image (an image without the board), or None (counted ``no_board``)."""
-        from eyesync.clients.vision.lines import line_message
-
-        message = line_message(image, stamp, seq, self.options.line_rows)
-        if message is None:
-            self.images.skipped["no_board"] += 1  # neither the board nor a line
-            log.info("%s: image %d skipped: no_board, and too few line points", topic, self.images.images)
-            return None
-        self.images.found += 1  # an image that gave a detection, a line's
-        return message
+        self.images.found += 1  # an image that gave a detection, the board's or a line's
+        return topic, message
 
 
 def _same_camera(a: dict, b: dict) -> bool:

@@ -43,6 +43,12 @@ def worker_scheduling(priority: int) -> str:
     return said
 
 
+def zenoh_priority(worker_priority: int) -> int:
+    """The priority of Zenoh's threads for a worker at ``worker_priority``: one step below it (at least 1), or 0
+    (the normal scheduler) when the worker has 0."""
+    return max(worker_priority - 1, 1) if worker_priority > 0 else 0
+
+
 class ZenohThreads:
     """Zenoh's runtime threads of this process under SCHED_FIFO ``priority`` (0: left alone).
 

@@ -56,7 +56,7 @@ from eyesync.service.messages import (JointState, LineDetection, MessageError, R
 from eyesync.service.planning import next_views_advice
 from eyesync.service.plausibility import RobotClock, accept_joint_batch, check_setup
 from eyesync.service.relinearizer import Relinearizer, Solved, freeze_heap, trim_heap
-from eyesync.service.scheduling import ZenohThreads, worker_scheduling
+from eyesync.service.scheduling import ZenohThreads, worker_scheduling, zenoh_priority
 from eyesync.service.zenoh_io import DEFAULT_PREFIX, INPUT_TOPICS, ZenohOptions, check_id, key, open_session
 
 log = logging.getLogger(__name__)
@@ -208,7 +208,7 @@ class EyesyncService:
         self._kernels_loaded = threading.Event()  # this process's compiled kernels (status.kernels_loaded)
         self._scheduling = "not started"  # what the worker thread runs under (``worker_scheduling``)
         # Zenoh's runtime threads one step below the worker (swept again each second: new links start their own)
-        self._zenoh_threads = ZenohThreads(max(self.cfg.worker_priority - 1, 1) if self.cfg.worker_priority > 0 else 0)
+        self._zenoh_threads = ZenohThreads(zenoh_priority(self.cfg.worker_priority))
         # The same folds' CPU time in this thread: what the wall time has beyond it is the machine's (the
         # worker descheduled, or waiting for the GIL), not the fold's cost.
         self._frame_update_cpu_s = _Recent(20_000)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, TextIO
 
-from eyesync.clients.vision.lines import line_message, may_hold_board
+from eyesync.clients.vision.lines import LINE_ROWS, line_message, may_hold_board
 from eyesync.clients.vision.sources import Frame
 from eyesync.clients.vision.targets import Rejected, TargetDetector, TargetSpec
 from eyesync.factors.errors import EyesyncError
@@ -104,6 +104,26 @@ def read_setup(path: str) -> dict:
     return obj
 
 
+def image_message(image, detector: TargetDetector, stamp: float, seqs: Counter, *, lines: bool = False,
+                  line_rows: int = LINE_ROWS) -> tuple[str, dict]:
+    """The contract message of one image: ``("camera/target", TargetDetection)``, or with ``lines``, for an image
+    with no part of the board (``no_board``), ``("camera/line", LineDetection)``. ``seqs[topic]`` is the message's
+    ``seq`` (the caller counts). Raises :class:`Rejected` when there is neither (``no_board`` also when the image
+    has no line either). Used by :func:`run_detect` and by a bag's solve (``service/rosbag_input.py``)."""
+    try:
+        if lines and not may_hold_board(image, detector.spec):
+            raise Rejected("no_board", "OpenCV's quick chessboard test failed")
+        detection = detector.detect(image)
+    except Rejected as rejected:
+        if not (lines and rejected.reason == "no_board"):
+            raise
+        line = line_message(image, stamp, seqs[LINE_TOPIC], line_rows)
+        if line is None:
+            raise Rejected("no_board", f"{rejected.detail}, and no line either") from None
+        return LINE_TOPIC, line
+    return TOPIC, detection.message(stamp, seqs[TOPIC])
+
+
 def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Callable[[str, dict], None]], *,
                image_size: tuple[int, int] | None = None, report: TextIO | None = sys.stderr,
                lines: bool = False) -> Summary:
@@ -128,6 +148,7 @@ def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Ca
     Summary
     """
     summary = Summary()
+    seqs: Counter = Counter()
 
     def skip(frame: Frame, reason: str, detail: str) -> None:
         summary.skipped[reason] += 1
@@ -144,26 +165,15 @@ def run_detect(frames: Iterable[Frame], detector: TargetDetector, sinks: list[Ca
                 skip(frame, "wrong_size", f"{w} x {h} px, the Setup's camera is {image_size[0]} x {image_size[1]}")
                 continue
             try:
-                if lines and not may_hold_board(frame.image, detector.spec):
-                    raise Rejected("no_board", "OpenCV's quick chessboard test failed")
-                detection = detector.detect(frame.image)
+                topic, message = image_message(frame.image, detector, frame.stamp, seqs, lines=lines)
             except Rejected as rejected:
-                line = (line_message(frame.image, frame.stamp, summary.lines)
-                        if lines and rejected.reason == "no_board" else None)
-                if line is None:
-                    skip(frame, rejected.reason, rejected.detail + (" and no line" if lines and
-                                                                     rejected.reason == "no_board" else ""))
-                    continue
-                for sink in sinks:
-                    sink(LINE_TOPIC, line)
-                summary.found += 1
-                summary.lines += 1
+                skip(frame, rejected.reason, rejected.detail)
                 continue
-            message = detection.message(frame.stamp, summary.found - summary.lines)
             for sink in sinks:
-                sink(TOPIC, message)
+                sink(topic, message)
+            seqs[topic] += 1
             summary.found += 1
-            log.debug("%s: %d points, edge width %.2f px", frame.name, len(detection.ids), detection.edge_width_px)
+            summary.lines += topic == LINE_TOPIC
     except KeyboardInterrupt:
         # A live camera runs until interrupted: what was detected is kept, the sinks close normally.
         summary.interrupted = True
